@@ -20,12 +20,17 @@ setup(
     zip_safe=True,
     maintainer="ACPO stack maintainers",
     maintainer_email="maintainers@acpo-stack.org",
-    description="ACPO and constrained policy-optimisation baselines: learner core, offline runner, learner and executor nodes.",
+    description=(
+        "ACPO and constrained policy-optimisation baselines: learner core, offline "
+        "runner, learner and executor nodes."
+    ),
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
-    entry_points={"console_scripts": [
-        "acpo-train = acpo_learner.cli.train:main",
-        "acpo-eval = acpo_learner.cli.evaluate:main",
-        "acpo-plot = acpo_learner.cli.plot:main",
-    ]},
+    entry_points={
+        "console_scripts": [
+            "acpo-train = acpo_learner.cli.train:main",
+            "acpo-eval = acpo_learner.cli.evaluate:main",
+            "acpo-plot = acpo_learner.cli.plot:main",
+        ]
+    },
 )

@@ -20,7 +20,10 @@ setup(
     zip_safe=True,
     maintainer="ACPO stack maintainers",
     maintainer_email="maintainers@acpo-stack.org",
-    description="Topic contract of the ACPO stack: topic names, QoS profiles and array codecs on stock message types.",
+    description=(
+        "Topic contract of the ACPO stack: topic names, QoS profiles and array "
+        "codecs on stock message types."
+    ),
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
     entry_points={"console_scripts": []},

@@ -20,7 +20,9 @@ setup(
     zip_safe=True,
     maintainer="ACPO stack maintainers",
     maintainer_email="maintainers@acpo-stack.org",
-    description="MuJoCo safety tasks compatible with Safety-Gymnasium, and the ROS 2 simulation node.",
+    description=(
+        "MuJoCo safety tasks compatible with Safety-Gymnasium, and the ROS 2 simulation node."
+    ),
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
     entry_points={"console_scripts": []},
