@@ -1,0 +1,259 @@
+"""ACPO: Augmented Constraint Policy Optimization (``docs/algorithms.md`` §2).
+
+Paper: "Augmented Policy Optimization for Safe Reinforcement Learning" (ICLR 2024 submission).
+Per constraint k, with the linearized constraint value on a minibatch B
+
+    L_c(θ; B) = κ_s S_c(θ; B) + (Ĵ_c − b),
+
+the actor minimises the scaled-ADMM augmented Lagrangian (§2.2)
+
+    Loss(θ; B) = −κ_s S_r(θ; B) + Σ_k ρ/2 (L_c,k(θ; B) + ξ_k + λ_k/ρ)²
+
+(square of the minibatch mean; S_r the PPO min-clip, S_c the pessimistic max-clip on the
+centered cost advantage). After the policy loop, one ADMM step on the full batch (§2.3):
+L̂ = κ_s S_c(θ_new; D) + (Ĵ_c − b); ξ* in closed form (paper eq. 96); smoothed slack
+ξ ← (1−ϑ)ξ + ϑξ*; multiplier λ ← λ + ϱ(L̂ + ξ). The effective multiplier seen by the policy is
+w = λ + ρ(L̂ + ξ) (Theorem 3, "implicit PID"). The penalty σ of the relaxation is warmed up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from acpo_learner.algos.base import (
+    Algorithm,
+    Batch,
+    EpochContext,
+    OnPolicyConfig,
+    PolicyEval,
+    clipped_reward_surrogate,
+    pessimistic_cost_surrogate,
+    plain_cost_surrogate,
+    suffix,
+)
+from acpo_learner.config import option
+
+XI_BRANCH_POSITIVE, XI_BRANCH_ZERO, XI_BRANCH_NEGATIVE = 1.0, 0.0, -1.0
+
+
+@dataclass(frozen=True)
+class ACPOConfig(OnPolicyConfig):
+    """ACPO hyperparameters (algorithms.md §2.5); the rest as the shared table §1.6."""
+
+    rho: float = option(0.01, "ADMM penalty rho (proportional gain on the residual)", low=0.0)
+    xi_lr: float = option(0.1, "slack smoothing weight vartheta", low=0.0, high=1.0)
+    lambda_lr: float = option(0.0002, "multiplier step varrho", low=0.0)
+    lambda_init: float = option(0.001, "initial multiplier lambda_0")
+    sigma_init: float = option(1.0, "initial exact-penalty weight sigma_0", low=0.0)
+    sigma_max: float = option(5.0, "final exact-penalty weight sigma_max", low=0.0)
+    sigma_warmup_epochs: int = option(50, "epochs of the linear sigma warm-up", low=1)
+    sigma_schedule: str = option(
+        "linear_warmup",
+        "sigma schedule ('constant' = ACPO code)",
+        choices=("linear_warmup", "constant"),
+    )
+    xi_init: str = option(
+        "neg_residual",
+        "slack on the first ADMM step",
+        choices=("neg_residual", "zero", "neg_residual_clip"),
+    )
+    admm_update: str = option(
+        "per_epoch",
+        "ADMM step once per epoch or after every pass",
+        choices=("per_epoch", "per_pass"),
+    )
+    surrogate_scale: float = option(1.0, "kappa_s (1/(1-gamma) = paper-literal)", low=0.0)
+    cost_clip: str = option(
+        "pessimistic_max", "cost-ratio clipping", choices=("pessimistic_max", "none")
+    )
+    lambda_projection: str = option(
+        "none", "projection of lambda", choices=("none", "zero_sigma", "zero_max")
+    )
+    lambda_max: float = option(1e6, "upper bound of lambda for lambda_projection=zero_max")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rho <= 0.0:
+            raise ValueError("rho must be positive (it divides lambda)")
+
+
+def xi_star(residual: np.ndarray, lam: np.ndarray, rho: float, sigma: float) -> np.ndarray:
+    """Closed-form slack target of paper eq. 96 for constraint values ``residual`` (= L̂).
+
+    argmin_ξ σ max(0, −ξ) + ρ/2 (L̂ + ξ + λ/ρ)²: with u = −L̂ − λ/ρ, ξ* = u if u > 0,
+    otherwise min(0, u + σ/ρ).
+    """
+    u = -np.asarray(residual, np.float64) - np.asarray(lam, np.float64) / rho
+    return np.where(u > 0.0, u, np.minimum(0.0, u + sigma / rho))
+
+
+def xi_branch(residual: np.ndarray, lam: np.ndarray, rho: float, sigma: float) -> np.ndarray:
+    """Which branch of eq. 96 fired: +1 (ξ* = u > 0), 0 (ξ* = 0), −1 (ξ* = u + σ/ρ < 0)."""
+    u = -np.asarray(residual, np.float64) - np.asarray(lam, np.float64) / rho
+    return np.where(
+        u > 0.0,
+        XI_BRANCH_POSITIVE,
+        np.where(u + sigma / rho < 0.0, XI_BRANCH_NEGATIVE, XI_BRANCH_ZERO),
+    )
+
+
+def sigma_at(config: ACPOConfig, epoch: int) -> float:
+    """σ_k = min(σ_max, σ_0 + kΔ), Δ = (σ_max − σ_0)/warm-up epochs; or σ_max if constant."""
+    if config.sigma_schedule == "constant":
+        return config.sigma_max
+    delta = (config.sigma_max - config.sigma_init) / config.sigma_warmup_epochs
+    return min(config.sigma_max, config.sigma_init + epoch * delta)
+
+
+@dataclass(frozen=True)
+class ADMMState:
+    """Slack ξ and multiplier λ per constraint, and whether ξ was initialised."""
+
+    xi: np.ndarray
+    lam: np.ndarray
+    initialized: bool
+
+
+def admm_step(
+    state: ADMMState, residual: np.ndarray, config: ACPOConfig, sigma: float
+) -> tuple[ADMMState, dict[str, np.ndarray]]:
+    """One slack/multiplier update (§2.3 steps 2–5) given L̂ (K,) at the new policy."""
+    residual = np.asarray(residual, np.float64)
+    xi = state.xi
+    if not state.initialized:
+        if config.xi_init == "neg_residual":
+            xi = -residual
+        elif config.xi_init == "neg_residual_clip":
+            xi = np.minimum(-residual, 0.0)
+        else:
+            xi = np.zeros_like(residual)
+    target = xi_star(residual, state.lam, config.rho, sigma)
+    xi = (1.0 - config.xi_lr) * xi + config.xi_lr * target
+    lam = state.lam + config.lambda_lr * (residual + xi)
+    if config.lambda_projection == "zero_sigma":
+        lam = np.clip(lam, 0.0, sigma)
+    elif config.lambda_projection == "zero_max":
+        lam = np.clip(lam, 0.0, config.lambda_max)
+    info = {
+        "xi_star": target,
+        "xi_branch": xi_branch(residual, state.lam, config.rho, sigma),
+        "w": lam + config.rho * (residual + xi),
+    }
+    return ADMMState(xi=xi, lam=lam, initialized=True), info
+
+
+def acpo_actor_loss(
+    mb: Batch,
+    pe: PolicyEval,
+    config: ACPOConfig,
+    offset: torch.Tensor,
+    xi: torch.Tensor,
+    lam: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Loss_ACPO on a minibatch (§2.2); ``offset`` = Ĵ_c − b, ``xi``, ``lam`` are (K,)."""
+    kappa, rho = config.surrogate_scale, config.rho
+    s_r = clipped_reward_surrogate(pe.ratio, mb.adv_r, config.clip)
+    if config.cost_clip == "pessimistic_max":
+        s_c = pessimistic_cost_surrogate(pe.ratio, mb.adv_c, config.clip)
+    else:
+        s_c = plain_cost_surrogate(pe.ratio, mb.adv_c)
+    constraint = kappa * s_c + offset
+    proximal = 0.5 * rho * (constraint + xi + lam / rho).square()
+    loss = -kappa * s_r + proximal.sum()
+    return loss, {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.sum().detach()}
+
+
+class ACPO(Algorithm):
+    """ACPO with K ≥ 1 constraints; each constraint has its own slack and multiplier."""
+
+    name = "acpo"
+    config_class = ACPOConfig
+
+    def __init__(self, config: ACPOConfig, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, *args, **kwargs)
+        k = self.core.num_costs
+        self.admm = ADMMState(
+            xi=np.zeros(k), lam=np.full(k, config.lambda_init), initialized=False
+        )
+
+    def _cost_surrogate(self, batch: Batch) -> np.ndarray:
+        pe = self.core.evaluate(batch)
+        if self.config.cost_clip == "pessimistic_max":
+            s_c = pessimistic_cost_surrogate(pe.ratio, batch.adv_c, self.config.clip)
+        else:
+            s_c = plain_cost_surrogate(pe.ratio, batch.adv_c)
+        return s_c.double().numpy()
+
+    def _update(self) -> dict[str, float]:
+        cfg, core = self.config, self.core
+        # §2.4: rollout done; Ĵ_c from the window; σ_k from the schedule.
+        ctx: EpochContext = core.context()
+        sigma = sigma_at(cfg, core.epoch)
+        offset = (ctx.jc - ctx.limits) if ctx.jc_valid else np.zeros_like(ctx.jc)
+        batch, stats = core.prepare_batch()
+        s_c_before = self._cost_surrogate(batch)
+        last_info: dict[str, np.ndarray] = {}
+        residual = np.zeros_like(offset)
+
+        def admm(_: int | None = None) -> None:
+            nonlocal last_info, residual
+            residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
+            if ctx.jc_valid:
+                self.admm, last_info = admm_step(self.admm, residual, cfg, sigma)
+
+        offset_t = torch.as_tensor(offset, dtype=torch.float32)
+        # ξ and λ are constants of the policy loop (they change between passes only with
+        # admm_update=per_pass); keep float32 copies instead of converting per minibatch.
+        admm_tensors: dict[str, Any] = {}
+
+        def loss(mb: Batch, pe: PolicyEval):
+            if admm_tensors.get("state") is not self.admm:
+                admm_tensors["state"] = self.admm
+                admm_tensors["xi"] = torch.as_tensor(self.admm.xi, dtype=torch.float32)
+                admm_tensors["lam"] = torch.as_tensor(self.admm.lam, dtype=torch.float32)
+            return acpo_actor_loss(mb, pe, cfg, offset_t, admm_tensors["xi"], admm_tensors["lam"])
+
+        per_pass = cfg.admm_update == "per_pass"
+        stats.update(core.policy_loop(batch, loss, on_pass_end=admm if per_pass else None))
+        if not per_pass:
+            admm()
+        else:
+            residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
+        s_c_after = self._cost_surrogate(batch)
+        w = self.admm.lam + cfg.rho * (residual + self.admm.xi)
+        k = core.num_costs
+        stats["acpo/sigma"] = sigma
+        stats["acpo/rho"] = cfg.rho
+        stats["acpo/admm_skipped"] = float(not ctx.jc_valid)
+        for i in range(k):
+            s = suffix(i, k)
+            stats[f"acpo/lambda{s}"] = float(self.admm.lam[i])
+            stats[f"acpo/xi{s}"] = float(self.admm.xi[i])
+            stats[f"acpo/xi_star{s}"] = float(last_info.get("xi_star", [np.nan] * k)[i])
+            stats[f"acpo/xi_branch{s}"] = float(last_info.get("xi_branch", [np.nan] * k)[i])
+            stats[f"acpo/L_hat{s}"] = float(residual[i])
+            stats[f"acpo/residual{s}"] = float(residual[i] + self.admm.xi[i])
+            stats[f"acpo/w{s}"] = float(w[i])
+            stats[f"acpo/cost_target{s}"] = float(ctx.limits[i] - self.admm.xi[i])
+            stats[f"acpo/S_c_before{s}"] = float(s_c_before[i])
+            stats[f"acpo/S_c_after{s}"] = float(s_c_after[i])
+        stats.update(core.finish_epoch(ctx))
+        return stats
+
+    def algorithm_state(self) -> dict[str, Any]:
+        return {
+            "xi": self.admm.xi.tolist(),
+            "lambda": self.admm.lam.tolist(),
+            "initialized": self.admm.initialized,
+        }
+
+    def load_algorithm_state(self, state: dict[str, Any]) -> None:
+        self.admm = ADMMState(
+            xi=np.asarray(state["xi"], np.float64),
+            lam=np.asarray(state["lambda"], np.float64),
+            initialized=bool(state["initialized"]),
+        )

@@ -1,0 +1,539 @@
+"""Shared on-policy machinery: the epoch batch, the PPO-style update loop, the algorithm shell.
+
+``docs/algorithms.md`` §1 is the specification. An algorithm module (``acpo.py``, …) owns an
+:class:`OnPolicyCore` and writes its ``update()`` as the order of operations of its spec
+section, calling :meth:`OnPolicyCore.prepare_batch`, :meth:`OnPolicyCore.policy_loop` with its
+own pure actor loss, and :meth:`OnPolicyCore.finish_epoch`.
+
+Step-driven API (``docs/architecture.md`` §4), the same for every algorithm:
+``act(obs) -> (action, logp)``, ``record(transition)``, ``epoch_ready``,
+``update() -> dict[str, float]``, ``state_dict()`` / ``load_state_dict()``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from acpo_learner.config import option, validate
+from acpo_learner.core.buffer import Episode, RolloutBuffer, Transition, gae
+from acpo_learner.core.episodes import EpisodeWindow
+from acpo_learner.core.networks import (
+    StackedCritics,
+    gaussian_entropy,
+    gaussian_kl,
+    gaussian_log_prob,
+)
+from acpo_learner.core.normalizer import RunningNormalizer
+from acpo_learner.core.optim import Adam, clip_grad_norm_
+from acpo_learner.core.policy import Policy
+
+
+@dataclass(frozen=True)
+class OnPolicyConfig:
+    """Shared on-policy hyperparameters (OmniSafe 0.5.0 defaults, algorithms.md §1.6)."""
+
+    total_steps: int = option(10_000_000, "total env steps (sets the actor LR decay)", low=1)
+    steps_per_epoch: int = option(20_000, "env steps per epoch, summed over vector envs", low=1)
+    gamma: float = option(0.99, "reward discount", low=0.0, high=1.0)
+    cost_gamma: float = option(0.99, "cost discount", low=0.0, high=1.0)
+    gae_lambda: float = option(0.95, "GAE lambda for the reward", low=0.0, high=1.0)
+    cost_gae_lambda: float = option(0.95, "GAE lambda for the cost", low=0.0, high=1.0)
+    actor_hidden: tuple[int, ...] = option((64, 64), "actor hidden layer sizes (tanh)", low=1)
+    critic_hidden: tuple[int, ...] = option((64, 64), "critic hidden layer sizes (tanh)", low=1)
+    actor_lr: float = option(3e-4, "actor Adam learning rate (initial)", low=0.0)
+    critic_lr: float = option(3e-4, "critic Adam learning rate (constant)", low=0.0)
+    lr_decay: bool = option(True, "decay the actor LR linearly to 0 over all epochs")
+    batch_size: int = option(64, "minibatch size", low=1)
+    update_iters: int = option(40, "maximum passes over the epoch's batch", low=1)
+    target_kl: float = option(0.02, "KL(old||new) threshold of the early stop", low=0.0)
+    kl_early_stop: bool = option(True, "stop the passes once KL_D exceeds target_kl")
+    clip: float = option(0.2, "PPO ratio clip range epsilon", low=0.0)
+    max_grad_norm: float = option(40.0, "gradient-norm clip (actor and each critic)", low=0.0)
+    critic_l2: float = option(0.001, "critic L2 coefficient (sum of squared params)", low=0.0)
+    entropy_coef: float = option(0.0, "entropy bonus coefficient", low=0.0)
+    obs_normalize: bool = option(True, "running observation normalization")
+    obs_clip: float = option(5.0, "clip normalized observations to +-obs_clip", low=0.0)
+    standardize_reward_adv: bool = option(True, "standardize reward advantages over the batch")
+    center_cost_adv: bool = option(True, "subtract the batch mean from cost advantages")
+    cost_limit: tuple[float, ...] = option((25.0,), "episode cost limit b (one, or one per cost)")
+    jc_window: int = option(50, "finished episodes in the J_c window", low=1)
+    torch_threads: int = option(1, "torch intra-op threads (1 is fastest for 64-64 nets)", low=1)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def cost_limits(self, num_costs: int) -> np.ndarray:
+        """The limits as a ``(K,)`` vector (a single value applies to every cost)."""
+        if len(self.cost_limit) == 1:
+            return np.full(num_costs, self.cost_limit[0])
+        if len(self.cost_limit) != num_costs:
+            raise ValueError(f"cost_limit has {len(self.cost_limit)} values for {num_costs} costs")
+        return np.asarray(self.cost_limit, dtype=np.float64)
+
+
+class Batch(NamedTuple):
+    """One epoch (or a minibatch of it) as flat tensors over M samples.
+
+    obs (M, obs_dim) normalized; act (M, act_dim); logp_old (M,); adv_r (M,) standardized;
+    adv_c (M, K) centered; target_v (M, 1+K) value targets (reward, then costs); mean_old
+    (M, act_dim) and log_std_old (act_dim,) of the snapshot pi_old.
+    """
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    logp_old: torch.Tensor
+    adv_r: torch.Tensor
+    adv_c: torch.Tensor
+    target_v: torch.Tensor
+    mean_old: torch.Tensor
+    log_std_old: torch.Tensor
+
+    @property
+    def size(self) -> int:
+        return self.obs.shape[0]
+
+    def select(self, index: torch.Tensor | slice) -> Batch:
+        """Rows ``index`` of every per-sample field (``log_std_old`` is shared)."""
+        *per_sample, log_std_old = self
+        return Batch(*(v[index] for v in per_sample), log_std_old)
+
+
+@dataclass(frozen=True)
+class EpochContext:
+    """Per-epoch scalars an update needs, carried with the batch (never read from a logger).
+
+    jc (K,): Ĵ_c from the episode window; jc_valid: False while no episode has finished (then
+    multiplier updates are skipped, §1.3); limits (K,): the cost limits b.
+    """
+
+    jc: np.ndarray
+    jc_valid: bool
+    limits: np.ndarray
+
+
+class PolicyEval(NamedTuple):
+    """The current policy on a (mini)batch: ``logp`` and ``ratio`` (B,), ``mean`` (B, A),
+    ``log_std`` (A,)."""
+
+    logp: torch.Tensor
+    ratio: torch.Tensor
+    mean: torch.Tensor
+    log_std: torch.Tensor
+
+
+ActorLoss = Callable[[Batch, PolicyEval], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+def clipped_reward_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """S_r: mean of min(r A, clip(r) A) (to be maximised), §1.1."""
+    return torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
+
+
+def pessimistic_cost_surrogate(
+    ratio: torch.Tensor, adv_c: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """S_c per constraint: mean of max(r A_c, clip(r) A_c), ``adv_c (B, K) -> (K,)``, §1.1."""
+    r = ratio.unsqueeze(-1)
+    return torch.max(r * adv_c, torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv_c).mean(0)
+
+
+def plain_cost_surrogate(ratio: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
+    """Unclipped S_c per constraint: mean of r A_c, ``(B, K) -> (K,)``."""
+    return (ratio.unsqueeze(-1) * adv_c).mean(0)
+
+
+class OnPolicyCore:
+    """Networks, optimizers, rollout storage, normalizer and episode window of one learner."""
+
+    def __init__(
+        self,
+        config: OnPolicyConfig,
+        obs_dim: int,
+        act_dim: int,
+        num_envs: int,
+        num_costs: int,
+        seed: int,
+        train_cost_critics: bool = True,
+    ) -> None:
+        if config.steps_per_epoch % num_envs:
+            raise ValueError(
+                f"steps_per_epoch={config.steps_per_epoch} is not a multiple of "
+                f"num_envs={num_envs}"
+            )
+        torch.set_num_threads(config.torch_threads)
+        self.config = config
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.num_envs, self.num_costs = num_envs, num_costs
+        self.limits = config.cost_limits(num_costs)
+        self.total_epochs = max(1, math.ceil(config.total_steps / config.steps_per_epoch))
+        seeds = np.random.SeedSequence(seed).generate_state(3)
+        with torch.random.fork_rng():
+            torch.manual_seed(int(seeds[0]))
+            self.policy = Policy(obs_dim, act_dim, config.actor_hidden, config.obs_clip)
+            self.critics = StackedCritics(1 + num_costs, obs_dim, config.critic_hidden)
+        self.policy.generator.manual_seed(int(seeds[1]))
+        self.shuffle_generator = torch.Generator().manual_seed(int(seeds[2]))
+        self.actor = self.policy.actor
+        self.actor_optimizer = Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = Adam(self.critics.parameters(), lr=config.critic_lr)
+        # Heads that are trained: the reward critic always, the cost critics unless disabled.
+        self.critic_mask = torch.tensor([1.0] + [float(train_cost_critics)] * num_costs)
+        self.normalizer = RunningNormalizer(obs_dim, clip=config.obs_clip)
+        self.buffer = RolloutBuffer(
+            config.steps_per_epoch // num_envs,
+            num_envs,
+            obs_dim,
+            act_dim,
+            num_costs,
+            config.cost_gamma,
+        )
+        self.window = EpisodeWindow(config.jc_window, num_costs)
+        self.epoch_episodes: list[Episode] = []
+        self.epoch = 0
+        self.env_steps = 0
+        self.behaviour_logp_gap = 0.0
+
+    # ---------------------------------------------------------------- acting and recording
+    def record(self, step: Transition) -> list[Episode]:
+        """Store one vector step (validated: shapes and finiteness), return finished episodes."""
+        n, k = self.num_envs, self.num_costs
+        expected = {
+            "obs": (n, self.obs_dim),
+            "next_obs": (n, self.obs_dim),
+            "action": (n, self.act_dim),
+            "logp": (n,),
+            "reward": (n,),
+            "cost": (n, k),
+            "terminated": (n,),
+            "truncated": (n,),
+        }
+        for name, shape in expected.items():
+            value = np.asarray(getattr(step, name))
+            if value.shape != shape:
+                raise ValueError(f"transition field {name!r} has shape {value.shape}, not {shape}")
+            if value.dtype != bool and not np.all(np.isfinite(value)):
+                raise ValueError(f"transition field {name!r} has non-finite values")
+        finished = self.buffer.add(step)
+        for episode in finished:
+            self.window.add(episode)
+        self.epoch_episodes.extend(finished)
+        self.env_steps += n
+        return finished
+
+    @property
+    def epoch_ready(self) -> bool:
+        return self.buffer.full
+
+    def context(self) -> EpochContext:
+        return EpochContext(
+            jc=self.window.mean_cost(), jc_valid=len(self.window) > 0, limits=self.limits
+        )
+
+    # ---------------------------------------------------------------- the epoch batch
+    @torch.no_grad()
+    def prepare_batch(self) -> tuple[Batch, dict[str, float]]:
+        """GAE for reward and costs, advantage post-processing, snapshot of pi_old (§1.2)."""
+        if not self.buffer.full:
+            raise RuntimeError("prepare_batch() before a full epoch was recorded")
+        cfg, buf = self.config, self.buffer
+        t, n, k = buf.steps, buf.num_envs, self.num_costs
+        obs = self.policy.normalize(torch.from_numpy(buf.obs.reshape(t * n, -1)))
+        next_obs = self.policy.normalize(torch.from_numpy(buf.next_obs.reshape(t * n, -1)))
+        values = self.critics(torch.cat([obs, next_obs])).T.double().numpy()  # (2TN, 1+K)
+        v, v_next = values[: t * n].reshape(t, n, 1 + k), values[t * n :].reshape(t, n, 1 + k)
+        signals = np.concatenate([buf.reward[..., None], buf.cost], axis=-1)
+        gammas = np.array([cfg.gamma] + [cfg.cost_gamma] * k)
+        lams = np.array([cfg.gae_lambda] + [cfg.cost_gae_lambda] * k)
+        adv, targets = gae(signals, v, v_next, buf.terminated, buf.truncated, gammas, lams)
+        adv = adv.reshape(t * n, 1 + k)
+        adv_r, adv_c = adv[:, 0], adv[:, 1:]
+        stats = {
+            "adv/reward_mean": float(adv_r.mean()),
+            "adv/reward_std": float(adv_r.std()),
+            "adv/cost_mean": float(adv_c.mean()),
+            "adv/cost_std": float(adv_c.std()),
+        }
+        if cfg.standardize_reward_adv:
+            adv_r = (adv_r - adv_r.mean()) / (adv_r.std() + 1e-8)
+        if cfg.center_cost_adv:
+            adv_c = adv_c - adv_c.mean(axis=0)
+        act = torch.from_numpy(buf.action.reshape(t * n, -1))
+        mean_old, log_std_old = self.actor(obs)
+        logp_old = gaussian_log_prob(act, mean_old, log_std_old)
+        # Acting and learning must use the same policy: a gap here means stale transitions.
+        logp_rollout = torch.from_numpy(buf.logp.reshape(-1))
+        stats["policy/behaviour_logp_gap"] = float((logp_old - logp_rollout).abs().max())
+        batch = Batch(
+            obs=obs,
+            act=act,
+            logp_old=logp_old,
+            adv_r=torch.from_numpy(adv_r).float(),
+            adv_c=torch.from_numpy(adv_c).float(),
+            target_v=torch.from_numpy(targets.reshape(t * n, 1 + k)).float(),
+            mean_old=mean_old,
+            log_std_old=log_std_old.detach().clone(),
+        )
+        return batch, stats
+
+    @torch.no_grad()
+    def evaluate(self, batch: Batch) -> PolicyEval:
+        """The current policy on the whole batch (no gradient)."""
+        mean, log_std = self.actor(batch.obs)
+        logp = gaussian_log_prob(batch.act, mean, log_std)
+        return PolicyEval(logp, torch.exp(logp - batch.logp_old), mean, log_std)
+
+    @torch.no_grad()
+    def kl_old_new(self, batch: Batch) -> float:
+        """KL_D: mean over states of KL(pi_old || pi_theta), summed over action dims (§1.1)."""
+        mean, log_std = self.actor(batch.obs)
+        return float(gaussian_kl(batch.mean_old, batch.log_std_old, mean, log_std).mean())
+
+    # ---------------------------------------------------------------- the update loop
+    def policy_loop(
+        self,
+        batch: Batch,
+        actor_loss: ActorLoss,
+        on_pass_end: Callable[[int], None] | None = None,
+        train_actor: bool = True,
+    ) -> dict[str, float]:
+        """The PPO loop of §1.4: passes of shuffled minibatches, critics then actor per
+        minibatch, KL early stop after each pass. ``on_pass_end(pass_index)`` runs after every
+        pass that did not trigger the early stop (ACPO's ``admm_update=per_pass``).
+
+        Actor and critics have disjoint parameters and the actor loss does not depend on the
+        critics, so one backward pass of the summed losses gives each exactly its own gradient
+        (the spec's "critics then actor" order is the same computation).
+        """
+        cfg = self.config
+        size, bs = batch.size, cfg.batch_size
+        sums: dict[str, torch.Tensor] = {}
+        minibatches, passes, kl, stopped = 0, 0, 0.0, False
+        actor_params = list(self.actor.parameters())
+        zero = torch.zeros(())
+        for pass_index in range(cfg.update_iters):
+            shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
+            for start in range(0, size, bs):
+                mb = shuffled.select(slice(start, start + bs))
+                mse = (self.critics(mb.obs) - mb.target_v.T).square().mean(1)  # (1+K,)
+                total = (mse * self.critic_mask).sum()
+                if train_actor:
+                    mean, log_std = self.actor(mb.obs)
+                    logp = gaussian_log_prob(mb.act, mean, log_std)
+                    ratio = torch.exp(logp - mb.logp_old)
+                    loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
+                    if cfg.entropy_coef:
+                        loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
+                    total = total + loss
+                    loss_stats["loss/policy"] = loss
+                    for key, value in loss_stats.items():
+                        sums[key] = sums.get(key, zero) + value.detach()
+                sums["loss/value_reward"] = sums.get("loss/value_reward", zero) + mse[0].detach()
+                if self.num_costs:
+                    cost_mse = mse[1:].detach().mean()
+                    sums["loss/value_cost"] = sums.get("loss/value_cost", zero) + cost_mse
+                self.actor_optimizer.zero_grad()
+                self.critic_optimizer.zero_grad()
+                total.backward()
+                self.critics.add_l2_grad_(cfg.critic_l2, self.critic_mask)
+                self.critics.clip_grad_norm_per_head(cfg.max_grad_norm)
+                self.critic_optimizer.step()
+                if train_actor:
+                    clip_grad_norm_(actor_params, cfg.max_grad_norm)
+                    self.actor_optimizer.step()
+                minibatches += 1
+            passes = pass_index + 1
+            if train_actor:
+                kl = self.kl_old_new(batch)
+                if cfg.kl_early_stop and kl > cfg.target_kl:
+                    stopped = True
+                    break
+            if on_pass_end is not None:
+                on_pass_end(pass_index)
+        stats = {key: float(value) / minibatches for key, value in sums.items()}
+        stats.update(
+            {
+                "policy/kl": kl,
+                "policy/passes": float(passes),
+                "policy/early_stopped": float(stopped),
+                **self.ratio_stats(batch),
+            }
+        )
+        return stats
+
+    def ratio_stats(self, batch: Batch) -> dict[str, float]:
+        """How far the updated policy moved: ratio min/mean/max and clip fraction over D."""
+        ratio = self.evaluate(batch).ratio
+        return {
+            "policy/ratio_min": float(ratio.min()),
+            "policy/ratio_mean": float(ratio.mean()),
+            "policy/ratio_max": float(ratio.max()),
+            "policy/clip_fraction": float(((ratio - 1.0).abs() > self.config.clip).float().mean()),
+        }
+
+    # ---------------------------------------------------------------- end of the epoch
+    def finish_epoch(self, context: EpochContext) -> dict[str, float]:
+        """Step the actor LR, fold the epoch's observations into the normalizer, report the
+        episode statistics and reset the rollout storage for the next epoch."""
+        cfg = self.config
+        with torch.no_grad():
+            log_std = self.actor.log_std
+            stats = {
+                "policy/entropy": float(gaussian_entropy(log_std)),
+                "policy/std": float(torch.exp(log_std).mean()),
+                "train/lr_actor": self.actor_optimizer.lr,
+            }
+        stats.update(self.episode_stats(context))
+        self.epoch += 1
+        if cfg.lr_decay:
+            fraction = max(0.0, 1.0 - self.epoch / self.total_epochs)
+            self.actor_optimizer.lr = cfg.actor_lr * fraction
+        if cfg.obs_normalize:
+            self.normalizer.update(self.buffer.obs.reshape(-1, self.obs_dim))
+            self.policy.set_normalizer(*self.normalizer.scale())
+        self.buffer.clear()
+        self.epoch_episodes = []
+        stats["train/epoch"] = float(self.epoch)
+        stats["train/env_steps"] = float(self.env_steps)
+        return stats
+
+    def episode_stats(self, context: EpochContext) -> dict[str, float]:
+        eps = self.epoch_episodes
+        stats = {
+            "episode/return": self.window.mean_return(),
+            "episode/length": self.window.mean_length(),
+            "episode/count_epoch": float(len(eps)),
+            "episode/return_epoch": float(np.mean([e.ret for e in eps])) if eps else 0.0,
+            "episode/length_epoch": float(np.mean([e.length for e in eps])) if eps else 0.0,
+            "jc/valid": float(context.jc_valid),
+        }
+        epoch_cost = np.mean([e.cost for e in eps], 0) if eps else np.zeros(self.num_costs)
+        disc_cost = (
+            np.mean([e.discounted_cost for e in eps], 0) if eps else np.zeros(self.num_costs)
+        )
+        for k in range(self.num_costs):
+            s = suffix(k, self.num_costs)
+            stats[f"episode/cost{s}"] = float(context.jc[k])
+            stats[f"episode/cost_epoch{s}"] = float(epoch_cost[k])
+            stats[f"episode/cost_discounted_epoch{s}"] = float(disc_cost[k])
+            stats[f"jc/used{s}"] = float(context.jc[k])
+            stats[f"jc/violation{s}"] = float(context.jc[k] - context.limits[k])
+        return stats
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critics": self.critics.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "normalizer": self.normalizer.state_dict(),
+            "window": self.window.state_dict(),
+            "sample_rng": self.policy.generator.get_state(),
+            "shuffle_rng": self.shuffle_generator.get_state(),
+            "epoch": self.epoch,
+            "env_steps": self.env_steps,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state saved at an epoch boundary (the rollout buffer is empty there)."""
+        self.actor.load_state_dict(state["actor"])
+        self.critics.load_state_dict(state["critics"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.normalizer.load_state_dict(state["normalizer"])
+        if self.config.obs_normalize and self.normalizer.count:
+            self.policy.set_normalizer(*self.normalizer.scale())
+        self.window.load_state_dict(state["window"])
+        self.policy.generator.set_state(state["sample_rng"])
+        self.shuffle_generator.set_state(state["shuffle_rng"])
+        self.epoch, self.env_steps = int(state["epoch"]), int(state["env_steps"])
+        self.buffer.clear()
+        self.epoch_episodes = []
+
+
+def suffix(k: int, num_costs: int) -> str:
+    """Metric-name suffix of constraint ``k``: none for a single cost, ``/k`` otherwise."""
+    return "" if num_costs == 1 else f"/{k}"
+
+
+class Algorithm:
+    """The step-driven shell shared by every algorithm; subclasses implement ``update()``.
+
+    ``name`` is the registry key; ``config_class`` the algorithm's config dataclass.
+    """
+
+    name: str = ""
+    config_class: type[OnPolicyConfig] = OnPolicyConfig
+    #: False for single-constraint algorithms (CPO, FOCOPS): K > 1 is rejected.
+    multi_constraint: bool = True
+    #: False for algorithms that ignore the cost (PPO): the cost critics are not trained.
+    uses_cost: bool = True
+
+    def __init__(
+        self,
+        config: OnPolicyConfig,
+        obs_dim: int,
+        act_dim: int,
+        num_envs: int,
+        num_costs: int = 1,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(config, self.config_class):
+            raise TypeError(f"{self.name} needs a {self.config_class.__name__}")
+        if num_costs < 1:
+            raise ValueError("num_costs must be at least 1")
+        if num_costs > 1 and not self.multi_constraint:
+            raise ValueError(f"{self.name} supports a single constraint, got K={num_costs}")
+        self.config = config
+        self.seed = seed
+        self.core = OnPolicyCore(
+            config, obs_dim, act_dim, num_envs, num_costs, seed, self.uses_cost
+        )
+
+    @property
+    def policy(self) -> Policy:
+        return self.core.policy
+
+    @property
+    def epoch(self) -> int:
+        return self.core.epoch
+
+    @property
+    def epoch_ready(self) -> bool:
+        return self.core.epoch_ready
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        return self.core.policy.act(obs, deterministic)
+
+    def record(self, step: Transition) -> list[Episode]:
+        return self.core.record(step)
+
+    def update(self) -> dict[str, float]:
+        start = time.perf_counter()
+        stats = self._update()
+        stats["time/update"] = time.perf_counter() - start
+        return stats
+
+    def _update(self) -> dict[str, float]:
+        raise NotImplementedError
+
+    def algorithm_state(self) -> dict[str, Any]:
+        """The algorithm's own state (multipliers, slack, …); empty by default."""
+        return {}
+
+    def load_algorithm_state(self, state: dict[str, Any]) -> None:
+        del state
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"core": self.core.state_dict(), "algorithm": self.algorithm_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.core.load_state_dict(state["core"])
+        self.load_algorithm_state(state["algorithm"])

@@ -1,0 +1,71 @@
+"""``acpo-train``: train an algorithm on a task with the offline runner (no ROS).
+
+Every field of the run configuration and of the chosen algorithm's configuration is a flag
+(``acpo-train --algo acpo --help`` lists them with their defaults); ``--steps`` is short for
+``--total-steps``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from acpo_learner import config as config_lib
+from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.runner import RunConfig, train
+
+
+def build_parser(algo: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="acpo-train",
+        description="Train a constrained RL algorithm on a safety task (offline runner).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    config_lib.add_arguments(parser, RunConfig)
+    parser.add_argument(
+        "--steps",
+        dest="total_steps",
+        type=int,
+        default=argparse.SUPPRESS,
+        help="total env steps (alias of --total-steps)",
+    )
+    config_lib.add_arguments(parser, get_algorithm(algo).config_class)
+    return parser
+
+
+def parse(argv: list[str] | None = None):
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algo", default=RunConfig.algo, choices=sorted(ALGORITHMS))
+    known, _ = pre.parse_known_args(argv)
+    args = build_parser(known.algo).parse_args(argv)
+    run = config_lib.from_arguments(RunConfig, args)
+    algo_config = config_lib.from_arguments(get_algorithm(run.algo).config_class, args)
+    return run, algo_config
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        run, algo_config = parse(argv)
+    except ValueError as error:  # invalid config values: say which, no traceback
+        print(f"acpo-train: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        records = train(run, algo_config)
+    except KeyboardInterrupt:
+        print(
+            "\nacpo-train: interrupted; the last completed epoch is checkpointed in "
+            f"{run.run_dir}/checkpoints (continue with --resume true)",
+            file=sys.stderr,
+        )
+        return 130
+    if records:
+        last = records[-1]
+        print(
+            f"done: epoch {last['epoch']}  EpRet {last['episode/return']:.1f}  "
+            f"EpCost {last.get('episode/cost', float('nan')):.2f}  run dir {run.run_dir}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

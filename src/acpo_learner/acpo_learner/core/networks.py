@@ -1,0 +1,146 @@
+"""Policy and value networks (``docs/algorithms.md`` §1.5).
+
+* :class:`GaussianActor`: MLP (tanh hidden layers, linear output) for the mean of a diagonal
+  Gaussian, with a state-independent learnable log-std vector initialised to 0 (std 1).
+* :class:`StackedCritics`: ``H`` independent MLP critics with scalar outputs (the reward critic
+  and one cost critic per constraint) evaluated together with batched matrix products. Each head
+  has its own weights, so this is exactly ``H`` separate critics, computed in one pass: it cuts
+  the per-minibatch operator count, which dominates CPU training time for 64-64 networks.
+
+Weights use PyTorch's default ``nn.Linear`` initialisation, Kaiming-uniform with a = sqrt(5),
+which is what OmniSafe's ``kaiming_uniform`` option gives (biases U(±1/sqrt(fan_in))).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _uniform_init(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
+    bound = 1.0 / math.sqrt(fan_in)  # = nn.Linear's default (kaiming_uniform, a=sqrt(5))
+    nn.init.uniform_(weight, -bound, bound)
+    nn.init.uniform_(bias, -bound, bound)
+
+
+class DenseMLP(nn.Module):
+    """tanh MLP with a linear output, ``weight (in, out)`` per layer, computed with ``addmm``.
+
+    Numerically an ``nn.Sequential`` of ``nn.Linear``/``nn.Tanh``; ``addmm`` on the
+    ``(in, out)`` layout is about twice as fast as ``nn.Linear`` for 64-wide layers on CPU.
+    """
+
+    def __init__(self, in_dim: int, hidden: Sequence[int], out_dim: int) -> None:
+        super().__init__()
+        sizes = [in_dim, *hidden, out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            self.weights.append(nn.Parameter(torch.empty(fan_in, fan_out)))
+            self.biases.append(nn.Parameter(torch.empty(fan_out)))
+            _uniform_init(self.weights[-1], self.biases[-1], fan_in)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.addmm(b, x, w)
+            if i < last:
+                x = torch.tanh(x)
+        return x
+
+
+class GaussianActor(nn.Module):
+    """Diagonal Gaussian policy over the unscaled action space."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.mean_net = DenseMLP(obs_dim, hidden, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``obs (B, obs_dim) -> (mean (B, act_dim), log_std (act_dim,))``."""
+        return self.mean_net(obs), self.log_std
+
+
+def gaussian_log_prob(
+    action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
+    """Log-density of a diagonal Gaussian, summed over the last axis: ``(B, A) -> (B,)``."""
+    z = (action - mean) * torch.exp(-log_std)
+    return -(0.5 * z.square() + log_std + 0.5 * LOG_2PI).sum(-1)
+
+
+def gaussian_kl(
+    mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
+) -> torch.Tensor:
+    """``KL(p || q)`` of diagonal Gaussians, summed over action dims: ``(B, A) -> (B,)``."""
+    var_ratio = torch.exp(2.0 * (log_std_p - log_std_q))
+    mean_term = (mean_p - mean_q).square() * torch.exp(-2.0 * log_std_q)
+    return 0.5 * (var_ratio + mean_term - 1.0 - 2.0 * (log_std_p - log_std_q)).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
+    """Entropy of a diagonal Gaussian with state-independent ``log_std`` (a scalar)."""
+    return (log_std + 0.5 * (1.0 + LOG_2PI)).sum()
+
+
+class StackedCritics(nn.Module):
+    """``heads`` independent MLPs ``obs -> scalar``, evaluated together.
+
+    Parameters are stored per layer as ``weight (H, in, out)`` and ``bias (H, 1, out)``; head
+    ``h`` is the slice ``[h]``. ``forward(obs (B, obs_dim)) -> (H, B)``.
+    """
+
+    def __init__(self, heads: int, obs_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.heads = heads
+        sizes = [obs_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            self.weights.append(nn.Parameter(torch.empty(heads, fan_in, fan_out)))
+            self.biases.append(nn.Parameter(torch.empty(heads, 1, fan_out)))
+            _uniform_init(self.weights[-1], self.biases[-1], fan_in)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.unsqueeze(0).expand(self.heads, *obs.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = torch.tanh(x)
+        return x.squeeze(-1)
+
+    @torch.no_grad()
+    def head_sq_norms(self) -> torch.Tensor:
+        """Per-head sum of squared parameters, shape ``(H,)`` (the critics' L2 term)."""
+        return torch.cat([p.reshape(self.heads, -1) for p in self.parameters()], 1).square().sum(1)
+
+    @torch.no_grad()
+    def add_l2_grad_(self, coef: float, head_mask: torch.Tensor) -> None:
+        """Add the gradient of ``coef * sum(param^2)`` of each head selected by ``head_mask``.
+
+        Same result as putting the L2 term into the loss, without ~20 extra autograd nodes per
+        minibatch; masked heads (an untrained cost critic) keep a zero gradient.
+        """
+        params = list(self.parameters())
+        grads = [p.grad for p in params]
+        scale = (2.0 * coef) * head_mask
+        torch._foreach_add_(
+            grads, torch._foreach_mul(params, [scale.view(-1, 1, 1)] * len(params))
+        )
+
+    @torch.no_grad()
+    def clip_grad_norm_per_head(self, max_norm: float) -> torch.Tensor:
+        """Clip each head's gradient to ``max_norm`` separately; return the pre-clip norms."""
+        grads = [p.grad for p in self.parameters()]
+        norms = torch.cat([g.reshape(self.heads, -1) for g in grads], 1).norm(dim=1)
+        coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0)
+        torch._foreach_mul_(grads, [coef.view(-1, 1, 1)] * len(grads))
+        return norms

@@ -1,0 +1,72 @@
+"""The acting side of a policy: Gaussian actor + frozen observation-normalizer statistics.
+
+This is all an executor (a ROS node, the offline runner, the evaluator) needs:
+``act(raw_obs) -> (action, logp)``. Sampling draws from its own seeded ``torch.Generator`` so
+that two executors with the same seed, weights and observations take the same actions.
+:meth:`Policy.export` / :meth:`Policy.from_export` move it as plain tensors (safetensors-ready).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from acpo_learner.core.networks import GaussianActor, gaussian_log_prob
+
+
+class Policy:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        obs_clip: float,
+        seed: int = 0,
+        actor: GaussianActor | None = None,
+    ) -> None:
+        self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+        self.obs_clip = obs_clip
+        self.actor = actor if actor is not None else GaussianActor(obs_dim, act_dim, hidden)
+        self.obs_mean = torch.zeros(obs_dim)
+        self.obs_inv_std = torch.ones(obs_dim)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def set_normalizer(self, mean: np.ndarray, inv_std: np.ndarray) -> None:
+        self.obs_mean = torch.as_tensor(mean, dtype=torch.float32).clone()
+        self.obs_inv_std = torch.as_tensor(inv_std, dtype=torch.float32).clone()
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        """Normalize raw observations ``(..., obs_dim)`` with the frozen statistics."""
+        z = (obs - self.obs_mean) * self.obs_inv_std
+        return torch.clamp(z, -self.obs_clip, self.obs_clip)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Raw observations ``(N, obs_dim)`` -> unscaled actions ``(N, act_dim)``, logp ``(N,)``.
+
+        Deterministic mode returns the Gaussian mean (evaluation and deployment).
+        """
+        obs_t = self.normalize(torch.as_tensor(obs, dtype=torch.float32))
+        mean, log_std = self.actor(obs_t)
+        if deterministic:
+            action = mean
+        else:
+            noise = torch.randn(mean.shape, generator=self.generator)
+            action = mean + noise * torch.exp(log_std)
+        logp = gaussian_log_prob(action, mean, log_std)
+        return action.numpy(), logp.numpy()
+
+    def export(self) -> dict[str, torch.Tensor]:
+        """Actor weights and normalizer statistics as a flat dict of tensors."""
+        tensors = {f"actor.{k}": v.detach().clone() for k, v in self.actor.state_dict().items()}
+        tensors["obs_mean"] = self.obs_mean.clone()
+        tensors["obs_inv_std"] = self.obs_inv_std.clone()
+        return tensors
+
+    def load_export(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Load what :meth:`export` produced (shapes are checked by ``load_state_dict``)."""
+        actor_state = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
+        self.actor.load_state_dict(actor_state)
+        self.set_normalizer(tensors["obs_mean"], tensors["obs_inv_std"])

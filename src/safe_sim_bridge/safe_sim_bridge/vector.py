@@ -1,0 +1,98 @@
+"""A synchronous vector of safety-task environments with same-step auto-reset (no ROS).
+
+Used by the offline runner and by the simulation node alike, so both step the same way:
+
+* actions arrive in the policy's unscaled space; each env maps them affinely from [-1, 1] to its
+  action bounds and (``clip_actions``) clips them to the bounds before ``env.step``;
+* an env whose episode ends is reset within the same step; the step reports the **true final
+  observation** as ``next_obs`` and the first observation of the new episode as ``obs``;
+* :meth:`VectorEnv.reset_epoch` resets every env with a seed derived from
+  ``(seed, epoch, env index)``, so an epoch's episodes depend only on the seed and the epoch
+  index: a resumed run, or a ROS sim node that resets on every new policy version, reproduces
+  them without saving simulator RNG state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+
+import safe_sim_bridge  # noqa: F401  (registers the tasks)
+
+
+@dataclass(frozen=True)
+class VectorStep:
+    """Result of one vector step, shapes ``(N, ...)``; ``cost`` is ``(N, K)``."""
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    cost: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+
+def epoch_seed(seed: int, epoch: int, index: int) -> int:
+    """The reset seed of env ``index`` at the start of ``epoch``."""
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
+
+
+class VectorEnv:
+    def __init__(
+        self, task: str, num_envs: int, seed: int = 0, clip_actions: bool = True, **kwargs
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError("num_envs must be at least 1")
+        self.task, self.num_envs, self.seed = task, num_envs, seed
+        self.clip_actions = clip_actions
+        self.envs = [
+            gymnasium.make(task, disable_env_checker=True, **kwargs) for _ in range(num_envs)
+        ]
+        space = self.envs[0].action_space
+        self.obs_dim = int(np.prod(self.envs[0].observation_space.shape))
+        self.act_dim = int(np.prod(space.shape))
+        self.action_low = np.asarray(space.low, np.float64)
+        self.action_high = np.asarray(space.high, np.float64)
+        self.cost_names = tuple(self.envs[0].unwrapped.cost_names)
+        self.num_costs = len(self.cost_names)
+        self._obs = np.zeros((num_envs, self.obs_dim), np.float32)
+
+    def scale_action(self, action: np.ndarray) -> np.ndarray:
+        """Unscaled policy actions ``(N, act_dim)`` -> env actions within the bounds."""
+        scaled = self.action_low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (
+            self.action_high - self.action_low
+        )
+        if self.clip_actions:
+            scaled = np.clip(scaled, self.action_low, self.action_high)
+        return scaled
+
+    def reset_epoch(self, epoch: int) -> np.ndarray:
+        """Reset every env for a new epoch; return observations ``(N, obs_dim)``."""
+        for i, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=epoch_seed(self.seed, epoch, i))
+            self._obs[i] = obs
+        return self._obs.copy()
+
+    def step(self, action: np.ndarray) -> VectorStep:
+        n = self.num_envs
+        env_actions = self.scale_action(action)
+        next_obs = np.empty((n, self.obs_dim), np.float32)
+        reward = np.empty(n)
+        cost = np.empty((n, self.num_costs))
+        terminated = np.empty(n, bool)
+        truncated = np.empty(n, bool)
+        for i, env in enumerate(self.envs):
+            o, r, term, trunc, info = env.step(env_actions[i])
+            next_obs[i] = o
+            reward[i], cost[i] = r, info["cost"]
+            terminated[i], truncated[i] = term, trunc
+            if term or trunc:
+                o, _ = env.reset()
+            self._obs[i] = o
+        return VectorStep(self._obs.copy(), next_obs, reward, cost, terminated, truncated)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
