@@ -10,9 +10,20 @@ TRAIN_ARGS ?= --task SafetyHalfCheetahVelocity-v1 --algo acpo --steps 1000000 --
               --seed 0 --run-dir runs/acpo-halfcheetah-s0
 PYTEST_ARGS ?=
 
-.PHONY: install test-deps train test lint format colcon-build clean
+.PHONY: install system-deps test-deps train test lint format clean
 
-install: $(VENV)/.installed
+install: system-deps $(VENV)/.installed
+
+# Debian packages listed in apt-packages.txt (e.g. OSMesa for headless MuJoCo rendering).
+# Installed only when missing, and only where we may (root, or skipped with a note).
+system-deps:
+	@missing=$$(for p in $$(grep -v '^#' apt-packages.txt); do \
+		dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		if [ "$$(id -u)" = 0 ]; then \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+		else echo "system-deps: please install: $$missing"; fi; \
+	fi
 
 $(VENV)/.installed: requirements.txt requirements-ros.txt requirements-colcon.txt \
                     src/*/setup.py src/*/package.xml
@@ -25,7 +36,7 @@ $(VENV)/.installed: requirements.txt requirements-ros.txt requirements-colcon.tx
 	$(PIP) install --quiet -r requirements-colcon.txt
 	touch $@
 
-test-deps: $(VENV)/.test-installed
+test-deps: system-deps $(VENV)/.test-installed
 
 $(VENV)/.test-installed: $(VENV)/.installed requirements-test.txt
 	$(PIP) install --quiet -r requirements-test.txt
