@@ -26,6 +26,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
+from safe_sim_bridge.tasks.navigation.headless import check_render_backend
 from safe_sim_bridge.tasks.navigation.layout import Placement, sample_layout, sample_yaws
 from safe_sim_bridge.tasks.navigation.lidar import LIDAR_BINS, ego_xy, pseudo_lidar
 from safe_sim_bridge.tasks.navigation.robots import ROBOTS, RobotHandle
@@ -175,6 +176,7 @@ class NavigationEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
+            check_render_backend()
             height, width = self._render_size
             visual = self.model.vis.global_
             visual.offwidth = max(visual.offwidth, width)

@@ -28,4 +28,19 @@ def select_headless_backend() -> str | None:
     return HEADLESS_BACKEND
 
 
+def check_render_backend() -> None:
+    """Raise a clear error instead of letting GLFW abort the process on a headless machine.
+
+    Called before a :class:`mujoco.Renderer` is created: with ``MUJOCO_GL`` unset (or
+    ``glfw``) and no display, MuJoCo has picked GLFW, which cannot work here.
+    """
+    backend = os.environ.get("MUJOCO_GL", "").lower()
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if backend in ("", "glfw") and not has_display:
+        raise RuntimeError(
+            "no display and MUJOCO_GL is unset: mujoco was imported before safe_sim_bridge, "
+            "so it chose GLFW. Set MUJOCO_GL=osmesa (or egl) before importing mujoco."
+        )
+
+
 select_headless_backend()
