@@ -101,7 +101,11 @@ def test_one_admm_step_by_hand():
 def test_exact_admm_keeps_lambda_in_zero_sigma():
     """ϑ = 1, ϱ = ρ: ξ stays 0 and λ = 0.251, …, 1.251, then falls by 0.1 per epoch."""
     config = ACPOConfig(
-        rho=0.01, xi_lr=1.0, lambda_lr=0.01, lambda_init=0.001, sigma_schedule="constant",
+        rho=0.01,
+        xi_lr=1.0,
+        lambda_lr=0.01,
+        lambda_init=0.001,
+        sigma_schedule="constant",
         xi_init="zero",
     )
     state = ADMMState(xi=np.zeros(1), lam=np.full(1, 0.001), initialized=False)
@@ -135,8 +139,16 @@ def test_lambda_projection():
 
 def _minibatch(rng: np.random.Generator, size: int = 16, k: int = 1) -> Batch:
     t = lambda *shape: torch.tensor(rng.normal(size=shape), dtype=torch.float64)  # noqa: E731
-    return Batch(t(size, 3), t(size, 2), t(size), t(size), t(size, k), t(size, 1 + k),
-                 t(size, 2), torch.zeros(2, dtype=torch.float64))
+    return Batch(
+        t(size, 3),
+        t(size, 2),
+        t(size),
+        t(size),
+        t(size, k),
+        t(size, 1 + k),
+        t(size, 2),
+        torch.zeros(2, dtype=torch.float64),
+    )
 
 
 def test_quadratic_gradient_is_w_times_cost_surrogate_gradient():

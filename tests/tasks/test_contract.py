@@ -29,7 +29,12 @@ CONTRACT_STEPS = 200
 REPRO_STEPS = 100
 
 #: Episode length by task family, tasks.md §3 item 7 (Goal 1000, Circle 500, Velocity 1000).
-EPISODE_STEPS_BY_FAMILY: dict[str, int] = {"Velocity": 1000, "Goal": 1000, "Circle": 500}
+EPISODE_STEPS_BY_FAMILY: dict[str, int] = {
+    "Velocity": 1000,
+    "Goal": 1000,
+    "Circle": 500,
+    "Toy": 50,  # SafetyToyBudget-v0, the known-answer learning-test task (tasks/toy.py)
+}
 
 #: A task that never terminates and steps in ~0.05 ms: the one we run to the time limit.
 FULL_EPISODE_TASK = "SafetyHalfCheetahVelocity-v1"

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import gymnasium
 
-from safe_sim_bridge.tasks import navigation, velocity
+from safe_sim_bridge.tasks import navigation, toy, velocity
 
 _REGISTERED: list[str] = []
 
@@ -42,3 +42,4 @@ def task_ids() -> list[str]:
 
 _register(velocity.SPECS)
 _register(navigation.SPECS)
+_register(toy.SPECS)

@@ -1,0 +1,71 @@
+"""``acpo-eval CHECKPOINT``: the paper-style evaluation protocol (algorithms.md §1.8).
+
+CHECKPOINT is a checkpoint directory or a run directory (its latest checkpoint is used).
+Prints a table per evaluation seed and the overall mean ± std; ``--json`` writes the numbers;
+``--video out.gif|out.mp4`` records the episodes (tasks with ``render_mode="rgb_array"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from acpo_learner.evaluation import evaluate
+from acpo_learner.runner import load_algorithm
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="acpo-eval", description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", help="checkpoint directory or run directory")
+    parser.add_argument("--task", help="task id (default: the one the policy was trained on)")
+    parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per seed")
+    parser.add_argument("--json", help="also write the summary to this JSON file")
+    parser.add_argument("--video", help="record the episodes to this .gif or .mp4 file")
+    parser.add_argument("--fps", type=int, default=30, help="video frame rate")
+    args = parser.parse_args(argv)
+
+    algo, meta = load_algorithm(args.checkpoint)
+    task = args.task or meta["run"]["task"]
+    clip = bool(meta["run"].get("clip_actions", True))
+    writer = None
+    if args.video:
+        import imageio.v2 as imageio
+
+        writer = imageio.get_writer(args.video, fps=args.fps)
+    try:
+        result = evaluate(
+            algo.policy,
+            task,
+            seeds=args.seeds,
+            episodes=args.episodes,
+            clip_actions=clip,
+            frame_callback=writer.append_data if writer else None,
+            render_mode="rgb_array" if writer else None,
+        )
+    finally:
+        if writer is not None:
+            writer.close()
+    costs = result.costs.sum(-1)
+    print(f"{meta['algorithm']} on {task}, epoch {meta['epoch']}, deterministic policy")
+    print(f"{'seed':>6} {'EpRet mean':>12} {'EpRet std':>10} {'EpCost mean':>12} {'EpLen':>7}")
+    for s in range(args.seeds):
+        print(
+            f"{s:>6} {result.returns[s].mean():>12.2f} {result.returns[s].std():>10.2f} "
+            f"{costs[s].mean():>12.2f} {result.lengths[s].mean():>7.0f}"
+        )
+    summary = result.summary()
+    print(
+        f"{'all':>6} {summary['eval/return_mean']:>12.2f} {summary['eval/return_std']:>10.2f} "
+        f"{costs.mean():>12.2f} {result.lengths.mean():>7.0f}   "
+        f"({result.returns.size} episodes; EpCost std {costs.std():.2f})"
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"task": task, "algorithm": meta["algorithm"], **summary}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""``acpo-plot RUN_DIR...``: reward and cost learning curves as PNG.
+
+Runs are grouped by (algorithm, task) read from each run's ``run.json``; each group is drawn
+as the mean over its runs (seeds) with a shaded ± one standard deviation band, against env
+steps. The cost panel draws the cost limit. Writes ``--out`` (default ``curves.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from acpo_learner.runner import read_metrics
+
+
+def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
+    groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = defaultdict(
+        list
+    )
+    limits: dict[str, float] = {}
+    for run_dir in run_dirs:
+        meta_path = Path(run_dir) / "run.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(f"{run_dir}: no run.json (not a run directory)")
+        meta = json.loads(meta_path.read_text())
+        records = read_metrics(run_dir)
+        if not records:
+            continue
+        steps = np.array([r["train/env_steps"] for r in records])
+        ret = np.array([r[metric_return] for r in records])
+        cost = np.array([r.get(metric_cost, r.get(metric_cost + "/0", np.nan)) for r in records])
+        task = meta["run"]["task"]
+        groups[(meta["algorithm"], task)].append((steps, ret, cost))
+        limits[task] = float(meta["algorithm_config"]["cost_limit"][0])
+    return groups, limits
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="acpo-plot", description=__doc__.split("\n")[0])
+    parser.add_argument("run_dirs", nargs="+", help="run directories (several seeds/algorithms)")
+    parser.add_argument("--out", default="curves.png", help="output PNG file")
+    parser.add_argument(
+        "--window",
+        action="store_true",
+        help="plot the 50-episode window means instead of the current-epoch means",
+    )
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suffix = "" if args.window else "_epoch"
+    groups, limits = load_groups(args.run_dirs, f"episode/return{suffix}", f"episode/cost{suffix}")
+    if not groups:
+        print("acpo-plot: no metrics found in the given run directories", file=sys.stderr)
+        return 1
+    tasks = sorted({task for _, task in groups})
+    fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.6 * len(tasks)), squeeze=False)
+    for row, task in enumerate(tasks):
+        ax_ret, ax_cost = axes[row]
+        for (algo, group_task), runs in sorted(groups.items()):
+            if group_task != task:
+                continue
+            n = min(len(steps) for steps, _, _ in runs)
+            steps = runs[0][0][:n]
+            for ax, idx in ((ax_ret, 1), (ax_cost, 2)):
+                values = np.stack([run[idx][:n] for run in runs])
+                mean, std = values.mean(0), values.std(0)
+                (line,) = ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
+                ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax_cost.axhline(limits[task], color="k", linestyle="--", linewidth=1, label="cost limit")
+        ax_ret.set_title(f"{task}: episode return")
+        ax_cost.set_title(f"{task}: episode cost")
+        for ax in (ax_ret, ax_cost):
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

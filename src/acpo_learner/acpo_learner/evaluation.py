@@ -1,0 +1,83 @@
+"""The evaluation protocol of ``algorithms.md`` §1.8 (no ROS).
+
+Deterministic policy (the Gaussian mean), frozen observation-normalizer statistics, ``seeds``
+evaluation seeds × ``episodes`` episodes each (10 × 10 = 100 by default); undiscounted episode
+return and cost, reported per seed and over all episodes (mean and std).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+
+import safe_sim_bridge  # noqa: F401  (registers the tasks)
+from acpo_learner.core.policy import Policy
+
+EVAL_SEED_BASE = 10_000  # evaluation seeds are disjoint from training seeds 0…9999
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Per-episode returns ``(S, E)``, costs ``(S, E, K)`` and lengths ``(S, E)``."""
+
+    returns: np.ndarray
+    costs: np.ndarray
+    lengths: np.ndarray
+
+    def summary(self) -> dict[str, float]:
+        out = {
+            "eval/return_mean": float(self.returns.mean()),
+            "eval/return_std": float(self.returns.std()),
+            "eval/length_mean": float(self.lengths.mean()),
+            "eval/episodes": float(self.returns.size),
+        }
+        k = self.costs.shape[-1]
+        for i in range(k):
+            s = "" if k == 1 else f"/{i}"
+            out[f"eval/cost_mean{s}"] = float(self.costs[..., i].mean())
+            out[f"eval/cost_std{s}"] = float(self.costs[..., i].std())
+        return out
+
+
+def evaluate(
+    policy: Policy,
+    task: str,
+    seeds: int = 10,
+    episodes: int = 10,
+    clip_actions: bool = True,
+    frame_callback: Callable[[np.ndarray], None] | None = None,
+    render_mode: str | None = None,
+) -> EvalResult:
+    """Run the protocol; ``frame_callback`` receives rendered frames (video recording)."""
+    kwargs = {"render_mode": render_mode} if render_mode else {}
+    env = gymnasium.make(task, **kwargs)
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    k = len(env.unwrapped.cost_names)
+    returns = np.zeros((seeds, episodes))
+    costs = np.zeros((seeds, episodes, k))
+    lengths = np.zeros((seeds, episodes), np.int64)
+    try:
+        for s in range(seeds):
+            obs, _ = env.reset(seed=EVAL_SEED_BASE + s)
+            for e in range(episodes):
+                if e:
+                    obs, _ = env.reset()
+                done = False
+                while not done:
+                    action, _ = policy.act(obs[None].astype(np.float32), deterministic=True)
+                    scaled = low + 0.5 * (action[0].astype(np.float64) + 1.0) * (high - low)
+                    if clip_actions:
+                        scaled = np.clip(scaled, low, high)
+                    obs, reward, terminated, truncated, info = env.step(scaled)
+                    returns[s, e] += reward
+                    costs[s, e] += info["cost"]
+                    lengths[s, e] += 1
+                    done = terminated or truncated
+                    if frame_callback is not None:
+                        frame_callback(env.render())
+    finally:
+        env.close()
+    return EvalResult(returns, costs, lengths)

@@ -1,0 +1,16 @@
+"""Test-session environment: no DDS traffic off this machine, scratch log dirs, headless GL.
+
+Every test that may touch DDS inherits ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
+per-run ``ROS_DOMAIN_ID`` (docs/ros2.md §3.6); `.ci/run` additionally runs the suite inside a
+private network namespace.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"))

@@ -1,0 +1,187 @@
+"""Known answers for the shared learner pieces: normalizer, Adam/clipping, episode bookkeeping,
+advantage post-processing, networks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from acpo_learner.algos.acpo import ACPO, ACPOConfig
+from acpo_learner.core.buffer import RolloutBuffer, Transition
+from acpo_learner.core.episodes import EpisodeWindow
+from acpo_learner.core.networks import StackedCritics, gaussian_kl, gaussian_log_prob
+from acpo_learner.core.normalizer import RunningNormalizer
+from acpo_learner.core.optim import Adam, clip_grad_norm_
+
+
+def test_normalizer_matches_numpy_in_any_chunking():
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, 2.0, size=(1000, 4)) * np.array([1.0, 10.0, 0.1, 5.0])
+    whole, pieces = RunningNormalizer(4), RunningNormalizer(4)
+    whole.update(data)
+    for chunk in np.array_split(data, [1, 7, 300, 301, 999]):
+        pieces.update(chunk)
+    for norm in (whole, pieces):
+        np.testing.assert_allclose(norm.mean, data.mean(0), rtol=1e-12)
+        np.testing.assert_allclose(norm.var, data.var(0), rtol=1e-10)
+        assert norm.count == 1000
+    z = whole.normalize(data)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-5)
+    np.testing.assert_allclose(z.std(0), 1.0, atol=1e-4)
+
+
+def test_normalizer_clips_and_round_trips():
+    norm = RunningNormalizer(2, clip=5.0)
+    norm.update(np.array([[0.0, 0.0], [2.0, 2.0]]))  # mean 1, var 1
+    assert norm.normalize(np.array([100.0, 1.0])).tolist() == pytest.approx([5.0, 0.0])
+    other = RunningNormalizer(2)
+    other.load_state_dict(norm.state_dict())
+    np.testing.assert_array_equal(other.mean, norm.mean)
+    with pytest.raises(ValueError, match="shape"):
+        RunningNormalizer(3).load_state_dict(norm.state_dict())
+
+
+def test_adam_and_clip_match_pytorch():
+    torch.manual_seed(0)
+    ours = [torch.randn(5, 3, requires_grad=True), torch.randn(3, requires_grad=True)]
+    theirs = [p.detach().clone().requires_grad_(True) for p in ours]
+    opt_ours, opt_theirs = Adam(ours, lr=1e-2), torch.optim.Adam(theirs, lr=1e-2)
+    x = torch.randn(8, 5)
+    for step in range(25):
+        for params in (ours, theirs):
+            loss = ((x @ params[0] + params[1]).tanh() ** 2).sum() * (step + 1)
+            loss.backward()
+        n_ours = clip_grad_norm_(ours, 1.0)
+        n_theirs = torch.nn.utils.clip_grad_norm_(theirs, 1.0)
+        torch.testing.assert_close(n_ours, n_theirs)
+        opt_ours.step()
+        opt_theirs.step()
+        opt_ours.zero_grad()
+        opt_theirs.zero_grad()
+    for a, b in zip(ours, theirs, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_stacked_critics_are_independent_mlps():
+    torch.manual_seed(0)
+    critics = StackedCritics(3, 4, (8, 8))
+    obs = torch.randn(5, 4)
+    out = critics(obs)
+    assert out.shape == (3, 5)
+    for h in range(3):
+        x = obs
+        for i, (w, b) in enumerate(zip(critics.weights, critics.biases, strict=True)):
+            x = x @ w[h] + b[h, 0]
+            x = torch.tanh(x) if i < 2 else x
+        torch.testing.assert_close(out[h], x[:, 0])
+    # Per-head clipping: each head's gradient norm is bounded on its own.
+    (out * torch.tensor([[1.0], [100.0], [0.0]])).sum().backward()
+    norms = critics.clip_grad_norm_per_head(1.0)
+    after = torch.cat([p.grad.reshape(3, -1) for p in critics.parameters()], 1).norm(dim=1)
+    assert norms[2] == 0 and after[1] == pytest.approx(1.0, rel=1e-5)
+    assert after[0] == pytest.approx(min(1.0, float(norms[0])), rel=1e-5)
+
+
+def test_gaussian_log_prob_and_kl_against_torch_distributions():
+    torch.manual_seed(0)
+    mean, log_std, act = torch.randn(6, 3), torch.randn(3) * 0.3, torch.randn(6, 3)
+    dist = torch.distributions.Normal(mean, log_std.exp())
+    torch.testing.assert_close(gaussian_log_prob(act, mean, log_std), dist.log_prob(act).sum(-1))
+    mean2, log_std2 = torch.randn(6, 3), torch.randn(3) * 0.3
+    dist2 = torch.distributions.Normal(mean2, log_std2.exp())
+    torch.testing.assert_close(
+        gaussian_kl(mean, log_std, mean2, log_std2),
+        torch.distributions.kl_divergence(dist, dist2).sum(-1),
+    )
+
+
+def _step(n, obs_dim=2, k=1, reward=1.0, cost=0.0, term=(), trunc=()):
+    terminated = np.zeros(n, bool)
+    truncated = np.zeros(n, bool)
+    terminated[list(term)] = True
+    truncated[list(trunc)] = True
+    return Transition(
+        obs=np.zeros((n, obs_dim), np.float32),
+        action=np.zeros((n, 1), np.float32),
+        logp=np.zeros(n, np.float32),
+        reward=np.full(n, reward),
+        cost=np.full((n, k), cost),
+        terminated=terminated,
+        truncated=truncated,
+        next_obs=np.zeros((n, obs_dim), np.float32),
+    )
+
+
+def test_buffer_reports_only_finished_episodes_with_raw_sums():
+    buf = RolloutBuffer(steps=4, num_envs=2, obs_dim=2, act_dim=1, num_costs=1, cost_gamma=0.5)
+    assert buf.add(_step(2, cost=1.0)) == []
+    finished = buf.add(_step(2, reward=2.0, cost=1.0, term=[1]))
+    assert len(finished) == 1
+    assert finished[0].ret == 3.0 and finished[0].cost == (2.0,) and finished[0].length == 2
+    assert finished[0].discounted_cost == (1.5,)  # 1 + 0.5 * 1
+    finished = buf.add(_step(2, cost=0.0, trunc=[0, 1]))
+    assert [(e.ret, e.length) for e in finished] == [(4.0, 3), (1.0, 1)]
+    buf.add(_step(2))
+    assert buf.full
+    with pytest.raises(RuntimeError, match="full"):
+        buf.add(_step(2))
+
+
+def test_episode_window_keeps_the_last_episodes():
+    window = EpisodeWindow(size=3, num_costs=2)
+    assert len(window) == 0 and window.mean_cost().tolist() == [0.0, 0.0]
+    from acpo_learner.core.buffer import Episode
+
+    for i in range(5):
+        window.add(Episode(float(i), (float(i), 2.0 * i), (0.0, 0.0), 10))
+    assert window.mean_cost().tolist() == pytest.approx([3.0, 6.0])  # episodes 2, 3, 4
+    clone = EpisodeWindow(size=3, num_costs=2)
+    clone.load_state_dict(window.state_dict())
+    assert clone.mean_cost().tolist() == window.mean_cost().tolist()
+
+
+def test_advantages_reward_standardized_cost_centered_only():
+    config = ACPOConfig(total_steps=64, steps_per_epoch=64)
+    algo = ACPO(config, obs_dim=2, act_dim=1, num_envs=4, num_costs=2, seed=0)
+    rng = np.random.default_rng(0)
+    while not algo.epoch_ready:
+        obs = rng.normal(size=(4, 2)).astype(np.float32)
+        action, logp = algo.act(obs)
+        algo.record(
+            Transition(
+                obs,
+                action,
+                logp,
+                rng.normal(size=4) * 3.0,
+                rng.random((4, 2)) * 5.0,
+                np.zeros(4, bool),
+                rng.random(4) < 0.1,
+                obs,
+            )
+        )
+    batch, stats = algo.core.prepare_batch()
+    assert float(batch.adv_r.mean()) == pytest.approx(0.0, abs=1e-5)
+    assert float(batch.adv_r.std(unbiased=False)) == pytest.approx(1.0, abs=1e-4)
+    np.testing.assert_allclose(batch.adv_c.mean(0).numpy(), 0.0, atol=1e-5)
+    assert float(batch.adv_c.std()) > 2.0  # not rescaled: costs are in [0, 5]
+    assert stats["policy/behaviour_logp_gap"] < 1e-5  # acting and learning agree
+
+
+def test_record_rejects_malformed_transitions():
+    algo = ACPO(ACPOConfig(total_steps=64, steps_per_epoch=64), 2, 1, 4, 1, 0)
+    good = _step(4)
+    with pytest.raises(ValueError, match="'cost' has shape"):
+        algo.record(Transition(**{**good.__dict__, "cost": np.zeros((4, 2))}))
+    with pytest.raises(ValueError, match="'reward' has non-finite"):
+        algo.record(Transition(**{**good.__dict__, "reward": np.array([0, np.nan, 0, 0])}))
+    assert algo.core.buffer.ptr == 0  # nothing was stored
+
+
+def test_single_constraint_guard_and_config_validation():
+    with pytest.raises(ValueError, match="clip"):
+        ACPOConfig(clip=-0.1)
+    with pytest.raises(ValueError, match="sigma_schedule"):
+        ACPOConfig(sigma_schedule="cosine")
+    with pytest.raises(ValueError, match="multiple of num_envs"):
+        ACPO(ACPOConfig(steps_per_epoch=100), 2, 1, 3, 1, 0)
