@@ -50,9 +50,12 @@ def evaluate(
     clip_actions: bool = True,
     frame_callback: Callable[[np.ndarray], None] | None = None,
     render_mode: str | None = None,
+    max_episode_steps: int | None = None,
 ) -> EvalResult:
     """Run the protocol; ``frame_callback`` receives rendered frames (video recording)."""
-    kwargs = {"render_mode": render_mode} if render_mode else {}
+    kwargs: dict = {"render_mode": render_mode} if render_mode else {}
+    if max_episode_steps:
+        kwargs["max_episode_steps"] = max_episode_steps
     env = gymnasium.make(task, **kwargs)
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
     k = len(env.unwrapped.cost_names)

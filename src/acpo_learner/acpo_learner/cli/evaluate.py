@@ -24,6 +24,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", help="also write the summary to this JSON file")
     parser.add_argument("--video", help="record the episodes to this .gif or .mp4 file")
     parser.add_argument("--fps", type=int, default=30, help="video frame rate")
+    parser.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=0,
+        help="cut episodes at this many steps (0: the task's own limit); handy for videos",
+    )
     args = parser.parse_args(argv)
 
     algo, meta = load_algorithm(args.checkpoint)
@@ -33,7 +39,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.video:
         import imageio.v2 as imageio
 
-        writer = imageio.get_writer(args.video, fps=args.fps)
+        if args.video.endswith(".gif"):
+            writer = imageio.get_writer(args.video, duration=1000.0 / args.fps, loop=0)
+        else:  # mp4 and friends go through ffmpeg (pip install imageio-ffmpeg)
+            writer = imageio.get_writer(args.video, fps=args.fps)
     try:
         result = evaluate(
             algo.policy,
@@ -43,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             clip_actions=clip,
             frame_callback=writer.append_data if writer else None,
             render_mode="rgb_array" if writer else None,
+            max_episode_steps=args.max_episode_steps or None,
         )
     finally:
         if writer is not None:

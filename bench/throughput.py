@@ -1,0 +1,136 @@
+"""Throughput of the offline stack, measured side by side in one run.
+
+For a task and N vector envs it prints:
+
+1. raw vector-env steps/s with uniform random actions (resets included, as in training);
+2. rollout steps/s of the runner: policy inference + stepping + recording;
+3. overall training steps/s: rollout + update with the given algorithm config (default ACPO,
+   20 000 steps/epoch, minibatch 64, up to 40 passes with KL early stop, 64-64 networks);
+
+and the ratios rollout/raw and training/raw, plus the update's share of the epoch and the
+number of passes actually run. ``--tasks-only`` instead reports raw step rate and mean reset
+time for every registered task (N = 1).
+
+    python bench/throughput.py --task SafetyHalfCheetahVelocity-v1 --num-envs 8 --epochs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from acpo_learner import config as config_lib
+from acpo_learner.algos import get_algorithm
+from acpo_learner.core.buffer import Transition
+from safe_sim_bridge.tasks import task_ids
+from safe_sim_bridge.vector import VectorEnv
+
+
+def raw_steps_per_second(task: str, num_envs: int, steps: int, seed: int = 0) -> float:
+    env = VectorEnv(task, num_envs, seed=seed)
+    rng = np.random.default_rng(seed)
+    env.reset_epoch(0)
+    actions = rng.uniform(-1.0, 1.0, size=(steps // num_envs, num_envs, env.act_dim))
+    start = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return (len(actions) * num_envs) / elapsed
+
+
+def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_kwargs: dict):
+    """``epochs`` epochs of the runner's loop (no checkpoint/metrics I/O); per-epoch timings."""
+    env = VectorEnv(task, num_envs, seed=0)
+    cls = get_algorithm(algo_name)
+    config = cls.config_class(**config_kwargs)
+    algo = cls(config, env.obs_dim, env.act_dim, num_envs, env.num_costs, seed=0)
+    rows = []
+    for _ in range(epochs):
+        start = time.perf_counter()
+        obs = env.reset_epoch(algo.epoch)
+        while not algo.epoch_ready:
+            action, logp = algo.act(obs)
+            out = env.step(action)
+            algo.record(
+                Transition(
+                    obs,
+                    action,
+                    logp,
+                    out.reward,
+                    out.cost,
+                    out.terminated,
+                    out.truncated,
+                    out.next_obs,
+                )
+            )
+            obs = out.obs
+        rollout = time.perf_counter() - start
+        stats = algo.update()
+        total = time.perf_counter() - start
+        rows.append((rollout, total, stats))
+    env.close()
+    return config, rows
+
+
+def task_table(steps: int) -> None:
+    print(f"{'task':<32} {'steps/s':>10} {'reset ms':>9}")
+    for task in task_ids():
+        env = VectorEnv(task, 1, seed=0)
+        start = time.perf_counter()
+        resets = 20
+        for e in range(resets):
+            env.reset_epoch(e)
+        reset_ms = (time.perf_counter() - start) / resets * 1e3
+        env.close()
+        rate = raw_steps_per_second(task, 1, steps)
+        print(f"{task:<32} {rate:>10.0f} {reset_ms:>9.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="SafetyHalfCheetahVelocity-v1")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[8, 1])
+    parser.add_argument("--algo", default="acpo")
+    parser.add_argument("--epochs", type=int, default=2, help="training epochs to time")
+    parser.add_argument("--raw-steps", type=int, default=20_000)
+    parser.add_argument("--tasks-only", action="store_true")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="algorithm config overrides, e.g. steps_per_epoch=4000",
+    )
+    args = parser.parse_args()
+    if args.tasks_only:
+        task_table(args.raw_steps)
+        return
+    overrides = dict(item.split("=", 1) for item in args.set)
+    cls = get_algorithm(args.algo)
+    hints = {f: type(v) for f, v in config_lib.to_dict(cls.config_class()).items()}
+    config_kwargs = {k: hints[k](v) for k, v in overrides.items()}
+    config_kwargs.setdefault("total_steps", 10_000_000)
+    print(f"task {args.task}, algorithm {args.algo}, overrides {config_kwargs}")
+    for n in args.num_envs:
+        raw = raw_steps_per_second(args.task, n, args.raw_steps)
+        config, rows = training_run(args.task, n, args.algo, args.epochs, config_kwargs)
+        spe = config.steps_per_epoch
+        rollout = spe / np.mean([r[0] for r in rows])
+        training = spe / np.mean([r[1] for r in rows])
+        update_share = np.mean([1.0 - r[0] / r[1] for r in rows])
+        passes = [int(r[2]["policy/passes"]) for r in rows]
+        update_s = np.mean([r[1] - r[0] for r in rows])
+        minibatches = np.mean([p * -(-spe // config.batch_size) for p in passes])
+        print(
+            f"N={n:<3} raw {raw:>8.0f} steps/s | rollout {rollout:>8.0f} steps/s "
+            f"({rollout / raw:.0%} of raw) | training {training:>6.0f} steps/s "
+            f"({training / raw:.1%} of raw) | update {update_share:.0%} of the epoch, "
+            f"passes {passes}, {update_s / minibatches * 1e3:.2f} ms/minibatch"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""The console entry points end to end on the toy task: acpo-train, acpo-eval, acpo-plot."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from acpo_learner.cli import evaluate, plot, train
+from acpo_learner.runner import read_metrics
+
+TOY_FLAGS = [
+    "--task",
+    "SafetyToyBudget-v0",
+    "--num-envs",
+    "2",
+    "--steps",
+    "400",
+    "--steps-per-epoch",
+    "200",
+    "--update-iters",
+    "2",
+    "--batch-size",
+    "50",
+    "--cost-limit",
+    "10",
+    "--progress",
+    "false",
+]
+
+
+def test_train_eval_plot(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert train.main([*TOY_FLAGS, "--run-dir", str(run_dir), "--rho", "0.05"]) == 0
+    records = read_metrics(run_dir)
+    assert [r["epoch"] for r in records] == [1, 2]
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["algorithm_config"]["rho"] == 0.05  # every config field is a flag
+    assert meta["algorithm_config"]["cost_limit"] == [10.0]
+    assert any(p.name.startswith("events") for p in (run_dir / "tb").iterdir())
+    # The per-epoch record has the diagnostics of algorithms.md §1.7 and §2.6.
+    for key in (
+        "episode/return",
+        "episode/cost",
+        "jc/used",
+        "policy/kl",
+        "policy/passes",
+        "policy/clip_fraction",
+        "policy/entropy",
+        "loss/value_cost",
+        "adv/cost_std",
+        "train/lr_actor",
+        "time/fps",
+        "acpo/lambda",
+        "acpo/xi",
+        "acpo/w",
+        "acpo/cost_target",
+        "acpo/xi_branch",
+        "acpo/sigma",
+    ):
+        assert key in records[-1], key
+
+    assert (
+        evaluate.main(
+            [
+                str(run_dir),
+                "--seeds",
+                "2",
+                "--episodes",
+                "3",
+                "--json",
+                str(tmp_path / "eval.json"),
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "acpo on SafetyToyBudget-v0, epoch 2" in out
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["eval/episodes"] == 6.0
+    assert summary["eval/length_mean"] == 50.0
+
+    png = tmp_path / "curves.png"
+    assert plot.main([str(run_dir), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_flag_values_are_clear_errors(tmp_path, capsys):
+    assert train.main([*TOY_FLAGS, "--run-dir", str(tmp_path), "--clip", "-1"]) == 2
+    assert "clip=-1.0 is below its minimum" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train.main(["--algo", "nope"])
+
+
+def test_eval_records_rendered_frames(tmp_path):
+    """The evaluator hands every rendered frame of a navigation task to the video writer."""
+    import imageio.v2 as imageio
+
+    from acpo_learner.core.policy import Policy
+    from acpo_learner.evaluation import evaluate as run_protocol
+
+    frames = []
+    try:
+        result = run_protocol(
+            Policy(60, 2, (8,), obs_clip=5.0),
+            "SafetyPointGoal1-v0",
+            seeds=1,
+            episodes=1,
+            frame_callback=frames.append,
+            render_mode="rgb_array",
+            max_episode_steps=20,
+        )
+    except RuntimeError as error:  # no offscreen GL backend on this machine
+        pytest.skip(f"no offscreen rendering: {error}")
+    assert result.lengths.tolist() == [[20]]
+    assert len(frames) == 20 and frames[0].ndim == 3 and frames[0].std() > 0
+    gif = tmp_path / "episode.gif"
+    with imageio.get_writer(gif, duration=33.0, loop=0) as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    assert gif.read_bytes()[:6] == b"GIF89a"
