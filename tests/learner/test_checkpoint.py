@@ -86,7 +86,6 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
     assert len(full) == EPOCHS
 
     run, algo = _configs(tmp_path / "split", keep_checkpoints=10)
-    half = ACPOConfig(**{**algo.__dict__})  # same config; stop after 2 epochs via on_epoch
 
     class Stop(Exception):
         pass
@@ -96,7 +95,7 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
             raise Stop
 
     with pytest.raises(Stop):
-        train(run, half, on_epoch=stop_after_two)
+        train(run, algo, on_epoch=stop_after_two)  # interrupted after 2 epochs
     assert latest_checkpoint(run.run_dir).name == "epoch_000002"
     resumed_run, _ = _configs(tmp_path / "split", resume=True)
     train(resumed_run, algo)
