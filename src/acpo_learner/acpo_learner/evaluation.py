@@ -15,6 +15,7 @@ import numpy as np
 
 import safe_sim_bridge  # noqa: F401  (registers the tasks)
 from acpo_learner.core.policy import Policy
+from safe_sim_bridge.vector import scale_action
 
 EVAL_SEED_BASE = 10_000  # evaluation seeds are disjoint from training seeds 0…9999
 
@@ -71,9 +72,7 @@ def evaluate(
                 done = False
                 while not done:
                     action, _ = policy.act(obs[None].astype(np.float32), deterministic=True)
-                    scaled = low + 0.5 * (action[0].astype(np.float64) + 1.0) * (high - low)
-                    if clip_actions:
-                        scaled = np.clip(scaled, low, high)
+                    scaled = scale_action(action[0], low, high, clip_actions)
                     obs, reward, terminated, truncated, info = env.step(scaled)
                     returns[s, e] += reward
                     costs[s, e] += info["cost"]

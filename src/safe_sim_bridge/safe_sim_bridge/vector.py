@@ -34,6 +34,14 @@ class VectorStep:
     truncated: np.ndarray
 
 
+def scale_action(
+    action: np.ndarray, low: np.ndarray, high: np.ndarray, clip: bool = True
+) -> np.ndarray:
+    """Map unscaled policy actions affinely from [-1, 1] to ``[low, high]`` (and clip)."""
+    scaled = low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (high - low)
+    return np.clip(scaled, low, high) if clip else scaled
+
+
 def epoch_seed(seed: int, epoch: int, index: int) -> int:
     """The reset seed of env ``index`` at the start of ``epoch``."""
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
@@ -61,12 +69,7 @@ class VectorEnv:
 
     def scale_action(self, action: np.ndarray) -> np.ndarray:
         """Unscaled policy actions ``(N, act_dim)`` -> env actions within the bounds."""
-        scaled = self.action_low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (
-            self.action_high - self.action_low
-        )
-        if self.clip_actions:
-            scaled = np.clip(scaled, self.action_low, self.action_high)
-        return scaled
+        return scale_action(action, self.action_low, self.action_high, self.clip_actions)
 
     def reset_epoch(self, epoch: int) -> np.ndarray:
         """Reset every env for a new epoch; return observations ``(N, obs_dim)``."""
