@@ -82,8 +82,9 @@ class VectorEnv:
         n = self.num_envs
         env_actions = self.scale_action(action)
         next_obs = np.empty((n, self.obs_dim), np.float32)
-        reward = np.empty(n)
-        cost = np.empty((n, self.num_costs))
+        # float32, the precision of the wire format, so the ROS graph trains on the same numbers.
+        reward = np.empty(n, np.float32)
+        cost = np.empty((n, self.num_costs), np.float32)
         terminated = np.empty(n, bool)
         truncated = np.empty(n, bool)
         for i, env in enumerate(self.envs):

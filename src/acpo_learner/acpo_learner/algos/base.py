@@ -32,7 +32,7 @@ from acpo_learner.core.networks import (
 )
 from acpo_learner.core.normalizer import RunningNormalizer
 from acpo_learner.core.optim import Adam, clip_grad_norm_
-from acpo_learner.core.policy import Policy
+from acpo_learner.core.policy import Policy, sampling_seed
 
 
 @dataclass(frozen=True)
@@ -173,13 +173,13 @@ class OnPolicyCore:
         self.num_envs, self.num_costs = num_envs, num_costs
         self.limits = config.cost_limits(num_costs)
         self.total_epochs = max(1, math.ceil(config.total_steps / config.steps_per_epoch))
-        seeds = np.random.SeedSequence(seed).generate_state(3)
+        seeds = np.random.SeedSequence(seed).generate_state(2)
         with torch.random.fork_rng():
             torch.manual_seed(int(seeds[0]))
             self.policy = Policy(obs_dim, act_dim, config.actor_hidden, config.obs_clip)
             self.critics = StackedCritics(1 + num_costs, obs_dim, config.critic_hidden)
-        self.policy.generator.manual_seed(int(seeds[1]))
-        self.shuffle_generator = torch.Generator().manual_seed(int(seeds[2]))
+        self.seed = seed
+        self.shuffle_generator = torch.Generator().manual_seed(int(seeds[1]))
         self.actor = self.policy.actor
         self.actor_optimizer = Adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_optimizer = Adam(self.critics.parameters(), lr=config.critic_lr)
@@ -199,6 +199,7 @@ class OnPolicyCore:
         self.epoch = 0
         self.env_steps = 0
         self.behaviour_logp_gap = 0.0
+        self.policy.reseed(sampling_seed(seed, self.epoch))
 
     # ---------------------------------------------------------------- acting and recording
     def record(self, step: Transition) -> list[Episode]:
@@ -399,6 +400,7 @@ class OnPolicyCore:
             self.policy.set_normalizer(*self.normalizer.scale())
         self.buffer.clear()
         self.epoch_episodes = []
+        self.policy.reseed(sampling_seed(self.seed, self.epoch))
         stats["train/epoch"] = float(self.epoch)
         stats["train/env_steps"] = float(self.env_steps)
         return stats
@@ -435,7 +437,6 @@ class OnPolicyCore:
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "normalizer": self.normalizer.state_dict(),
             "window": self.window.state_dict(),
-            "sample_rng": self.policy.generator.get_state(),
             "shuffle_rng": self.shuffle_generator.get_state(),
             "epoch": self.epoch,
             "env_steps": self.env_steps,
@@ -451,9 +452,9 @@ class OnPolicyCore:
         if self.config.obs_normalize and self.normalizer.count:
             self.policy.set_normalizer(*self.normalizer.scale())
         self.window.load_state_dict(state["window"])
-        self.policy.generator.set_state(state["sample_rng"])
         self.shuffle_generator.set_state(state["shuffle_rng"])
         self.epoch, self.env_steps = int(state["epoch"]), int(state["env_steps"])
+        self.policy.reseed(sampling_seed(self.seed, self.epoch))
         self.buffer.clear()
         self.epoch_episodes = []
 

@@ -16,6 +16,15 @@ import torch
 from acpo_learner.core.networks import GaussianActor, gaussian_log_prob
 
 
+def sampling_seed(seed: int, epoch: int) -> int:
+    """The seed of the action-sampling generator for ``epoch`` of a run seeded ``seed``.
+
+    The learner and a ROS policy executor both reseed with it when a policy version (= epoch)
+    starts, so they draw the same noise without ever exchanging generator state.
+    """
+    return int(np.random.SeedSequence(seed, spawn_key=(epoch,)).generate_state(1)[0])
+
+
 class Policy:
     def __init__(
         self,
@@ -32,6 +41,10 @@ class Policy:
         self.obs_mean = torch.zeros(obs_dim)
         self.obs_inv_std = torch.ones(obs_dim)
         self.generator = torch.Generator().manual_seed(seed)
+
+    def reseed(self, seed: int) -> None:
+        """Restart the action-sampling stream (see :func:`sampling_seed`)."""
+        self.generator.manual_seed(seed)
 
     def set_normalizer(self, mean: np.ndarray, inv_std: np.ndarray) -> None:
         self.obs_mean = torch.as_tensor(mean, dtype=torch.float32).clone()
