@@ -93,7 +93,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="SafetyHalfCheetahVelocity-v1")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[8, 1])
-    parser.add_argument("--algo", default="acpo")
+    parser.add_argument("--algorithm", "--algo", dest="algorithm", default="acpo")
     parser.add_argument("--epochs", type=int, default=2, help="training epochs to time")
     parser.add_argument("--raw-steps", type=int, default=20_000)
     parser.add_argument("--tasks-only", action="store_true")
@@ -109,14 +109,14 @@ def main() -> None:
         task_table(args.raw_steps)
         return
     overrides = dict(item.split("=", 1) for item in args.set)
-    cls = get_algorithm(args.algo)
+    cls = get_algorithm(args.algorithm)
     hints = {f: type(v) for f, v in config_lib.to_dict(cls.config_class()).items()}
     config_kwargs = {k: hints[k](v) for k, v in overrides.items()}
     config_kwargs.setdefault("total_steps", 10_000_000)
-    print(f"task {args.task}, algorithm {args.algo}, overrides {config_kwargs}")
+    print(f"task {args.task}, algorithm {args.algorithm}, overrides {config_kwargs}")
     for n in args.num_envs:
         raw = raw_steps_per_second(args.task, n, args.raw_steps)
-        config, rows = training_run(args.task, n, args.algo, args.epochs, config_kwargs)
+        config, rows = training_run(args.task, n, args.algorithm, args.epochs, config_kwargs)
         spe = config.steps_per_epoch
         rollout = spe / np.mean([r[0] for r in rows])
         training = spe / np.mean([r[1] for r in rows])

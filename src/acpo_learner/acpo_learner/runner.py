@@ -23,7 +23,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from acpo_learner import config as config_lib
 from acpo_learner.algos import Algorithm, OnPolicyConfig, get_algorithm
@@ -39,7 +41,7 @@ class RunConfig:
     """What to train and where to write it (the algorithm's own flags are separate)."""
 
     task: str = option("SafetyHalfCheetahVelocity-v1", "registered task id")
-    algo: str = option("acpo", "algorithm name (see the registry)")
+    algorithm: str = option("acpo", "algorithm name (see the registry)")
     seed: int = option(0, "seed of networks, sampling, shuffling and env resets", low=0)
     num_envs: int = option(8, "number of vectorised environments N", low=1)
     run_dir: str = option("runs/default", "run directory (created if missing)")
@@ -94,22 +96,51 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+class TaskSpec(NamedTuple):
+    """What a learner needs to know about a task without simulating it."""
+
+    obs_dim: int
+    act_dim: int
+    cost_names: tuple[str, ...]
+
+    @property
+    def num_costs(self) -> int:
+        return len(self.cost_names)
+
+
+def task_spec(task: str) -> TaskSpec:
+    """Observation/action sizes and cost names of a registered task (builds one env)."""
+    import gymnasium
+
+    import safe_sim_bridge  # noqa: F401  (registers the tasks)
+
+    env = gymnasium.make(task, disable_env_checker=True)
+    try:
+        return TaskSpec(
+            int(np.prod(env.observation_space.shape)),
+            int(np.prod(env.action_space.shape)),
+            tuple(env.unwrapped.cost_names),
+        )
+    finally:
+        env.close()
+
+
 def build_algorithm(
     run: RunConfig, algo_config: OnPolicyConfig, obs_dim: int, act_dim: int, num_costs: int
 ) -> Algorithm:
-    cls = get_algorithm(run.algo)
+    cls = get_algorithm(run.algorithm)
     return cls(algo_config, obs_dim, act_dim, run.num_envs, num_costs, run.seed)
 
 
-def checkpoint_metadata(run: RunConfig, algo: Algorithm, env: Any) -> dict[str, Any]:
+def checkpoint_metadata(run: RunConfig, algo: Algorithm, spec: Any) -> dict[str, Any]:
     """Everything needed to rebuild the algorithm (and its policy) from a checkpoint alone."""
     return {
         "run": config_lib.to_dict(run),
         "algorithm": algo.name,
         "algorithm_config": config_lib.to_dict(algo.config),
-        "obs_dim": env.obs_dim,
-        "act_dim": env.act_dim,
-        "cost_names": list(env.cost_names),
+        "obs_dim": spec.obs_dim,
+        "act_dim": spec.act_dim,
+        "cost_names": list(spec.cost_names),
         "epoch": algo.epoch,
     }
 
@@ -156,6 +187,67 @@ def load_algorithm(path: str | Path) -> tuple[Algorithm, dict[str, Any]]:
     return algo, meta
 
 
+class TrainingSession:
+    """A run directory and the algorithm trained in it: resume, per-epoch metrics and
+    checkpoints. The offline loop (:func:`train`) and the ROS learner node both drive one, so
+    they write the same files the same way.
+
+    ``close()`` writes a final checkpoint if the last completed epoch is not on disk yet (e.g.
+    after Ctrl-C with ``checkpoint_every > 1``); never one from the middle of an update.
+    """
+
+    def __init__(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
+        self.run, self.spec = run, spec
+        self.run_dir = Path(run.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.algo = build_algorithm(run, algo_config, spec.obs_dim, spec.act_dim, spec.num_costs)
+        resume_path = latest_checkpoint(self.run_dir) if run.resume else None
+        if resume_path is not None:
+            state, _ = checkpoint.load(resume_path)
+            self.algo.load_state_dict(state)
+        elif run.resume:
+            raise FileNotFoundError(f"resume: {self.run_dir} has no checkpoint")
+        meta = checkpoint_metadata(run, self.algo, spec)
+        checkpoint.write_json_atomic(self.run_dir / "run.json", {**meta, "task": run.task})
+        self.writer = MetricsWriter(self.run_dir, run.tensorboard, resume_epoch=self.algo.epoch)
+        self.saved_epoch = self.algo.epoch
+        self.updating = False
+
+    @property
+    def total_epochs(self) -> int:
+        return self.algo.core.total_epochs
+
+    @property
+    def done(self) -> bool:
+        return self.algo.epoch >= self.total_epochs
+
+    def update(self) -> dict[str, Any]:
+        """Run the algorithm's update on the recorded epoch; return the epoch's record."""
+        self.updating = True
+        try:
+            stats = self.algo.update()
+        finally:
+            self.updating = False
+        return {"epoch": self.algo.epoch, **stats}
+
+    def end_epoch(self, record: dict[str, Any]) -> None:
+        """Write the (completed) record and, when due, a checkpoint."""
+        self.writer.write(record)
+        if self.algo.epoch % self.run.checkpoint_every == 0 or self.done:
+            self.save()
+
+    def save(self) -> Path:
+        meta = checkpoint_metadata(self.run, self.algo, self.spec)
+        path = save_checkpoint(self.run_dir, self.algo, meta, self.run.keep_checkpoints)
+        self.saved_epoch = self.algo.epoch
+        return path
+
+    def close(self) -> None:
+        if not self.updating and self.algo.epoch > self.saved_epoch:
+            self.save()
+        self.writer.close()
+
+
 def train(
     run: RunConfig,
     algo_config: OnPolicyConfig,
@@ -164,36 +256,25 @@ def train(
     """Train to ``algo_config.total_steps``; return this call's per-epoch metric records."""
     from safe_sim_bridge.vector import VectorEnv
 
-    run_dir = Path(run.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     env = VectorEnv(run.task, run.num_envs, seed=run.seed, clip_actions=run.clip_actions)
-    algo = build_algorithm(run, algo_config, env.obs_dim, env.act_dim, env.num_costs)
-    resume_path = latest_checkpoint(run_dir) if run.resume else None
-    if resume_path is not None:
-        state, _ = checkpoint.load(resume_path)
-        algo.load_state_dict(state)
-    elif run.resume:
-        raise FileNotFoundError(f"--resume: {run_dir} has no checkpoint")
-    meta = checkpoint_metadata(run, algo, env)
-    checkpoint.write_json_atomic(run_dir / "run.json", {**meta, "task": run.task})
-    writer = MetricsWriter(run_dir, run.tensorboard, resume_epoch=algo.epoch)
-    total_epochs = algo.core.total_epochs
+    session = TrainingSession(run, algo_config, TaskSpec(env.obs_dim, env.act_dim, env.cost_names))
+    algo = session.algo
     steps_per_epoch = algo_config.steps_per_epoch
     bar = None
     if run.progress:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=total_epochs * steps_per_epoch,
+            total=session.total_epochs * steps_per_epoch,
             initial=algo.epoch * steps_per_epoch,
             unit="step",
             unit_scale=True,
             dynamic_ncols=True,
-            desc=f"{run.algo} {run.task}",
+            desc=f"{run.algorithm} {run.task}",
         )
     records: list[dict[str, Any]] = []
     try:
-        while algo.epoch < total_epochs:
+        while not session.done:
             start = time.perf_counter()
             obs = env.reset_epoch(algo.epoch)
             steps = 0
@@ -217,34 +298,40 @@ def train(
                 if bar is not None and steps % 1000 < run.num_envs:
                     bar.update(steps - bar.n + algo.epoch * steps_per_epoch)
             rollout_time = time.perf_counter() - start
-            stats = algo.update()
+            record = session.update()
             elapsed = time.perf_counter() - start
-            stats["time/rollout"] = rollout_time
-            stats["time/epoch"] = elapsed
-            stats["time/fps"] = steps_per_epoch / elapsed
-            stats["time/rollout_fps"] = steps_per_epoch / rollout_time
-            record = {"epoch": algo.epoch, **stats}
-            writer.write(record)
+            record.update(epoch_timing(steps_per_epoch, rollout_time, elapsed))
+            session.end_epoch(record)
             records.append(record)
-            if algo.epoch % run.checkpoint_every == 0 or algo.epoch == total_epochs:
-                save_checkpoint(
-                    run_dir, algo, checkpoint_metadata(run, algo, env), run.keep_checkpoints
-                )
             if on_epoch is not None:
                 on_epoch(record)
             if bar is not None:
                 bar.update(algo.epoch * steps_per_epoch - bar.n)
-                bar.set_postfix(
-                    EpRet=f"{stats['episode/return']:.1f}",
-                    EpCost=f"{stats.get('episode/cost', stats.get('episode/cost/0', 0.0)):.1f}",
-                    fps=f"{stats['time/fps']:.0f}",
-                )
+                bar.set_postfix(**progress_fields(record))
     finally:
         if bar is not None:
             bar.close()
-        writer.close()
+        session.close()
         env.close()
     return records
+
+
+def epoch_timing(steps: int, rollout_time: float, elapsed: float) -> dict[str, float]:
+    return {
+        "time/rollout": rollout_time,
+        "time/epoch": elapsed,
+        "time/fps": steps / elapsed,
+        "time/rollout_fps": steps / rollout_time,
+    }
+
+
+def progress_fields(record: dict[str, Any]) -> dict[str, str]:
+    cost = record.get("episode/cost", record.get("episode/cost/0", 0.0))
+    return {
+        "EpRet": f"{record['episode/return']:.1f}",
+        "EpCost": f"{cost:.1f}",
+        "fps": f"{record.get('time/fps', 0.0):.0f}",
+    }
 
 
 def strip_timing(record: dict[str, Any]) -> dict[str, Any]:

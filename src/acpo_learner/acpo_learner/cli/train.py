@@ -2,7 +2,7 @@
 
 Every field of the run configuration and of the chosen algorithm's configuration is a flag
 (``acpo-train --algo acpo --help`` lists them with their defaults); ``--steps`` is short for
-``--total-steps``.
+``--total-steps`` and ``--algo`` for ``--algorithm``.
 """
 
 from __future__ import annotations
@@ -23,6 +23,13 @@ def build_parser(algo: str) -> argparse.ArgumentParser:
     )
     config_lib.add_arguments(parser, RunConfig)
     parser.add_argument(
+        "--algo",
+        dest="algorithm",
+        choices=sorted(ALGORITHMS),
+        default=argparse.SUPPRESS,
+        help="alias of --algorithm",
+    )
+    parser.add_argument(
         "--steps",
         dest="total_steps",
         type=int,
@@ -35,11 +42,13 @@ def build_parser(algo: str) -> argparse.ArgumentParser:
 
 def parse(argv: list[str] | None = None):
     pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--algo", default=RunConfig.algo, choices=sorted(ALGORITHMS))
+    pre.add_argument(
+        "--algorithm", "--algo", dest="algorithm", default="acpo", choices=sorted(ALGORITHMS)
+    )
     known, _ = pre.parse_known_args(argv)
-    args = build_parser(known.algo).parse_args(argv)
+    args = build_parser(known.algorithm).parse_args(argv)
     run = config_lib.from_arguments(RunConfig, args)
-    algo_config = config_lib.from_arguments(get_algorithm(run.algo).config_class, args)
+    algo_config = config_lib.from_arguments(get_algorithm(run.algorithm).config_class, args)
     return run, algo_config
 
 
