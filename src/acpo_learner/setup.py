@@ -31,6 +31,10 @@ setup(
             "acpo-train = acpo_learner.cli.train:main",
             "acpo-eval = acpo_learner.cli.evaluate:main",
             "acpo-plot = acpo_learner.cli.plot:main",
+            "acpo-stack = acpo_learner.nodes.stack:main",
+            "stack = acpo_learner.nodes.stack:main",
+            "learner_node = acpo_learner.nodes.learner_node:main",
+            "policy_executor = acpo_learner.nodes.policy_executor:main",
         ]
     },
 )

@@ -6,6 +6,10 @@
   <description>Topic contract of the ACPO stack: topic names, QoS profiles and array codecs on stock message types.</description>
   <maintainer email="maintainers@acpo-stack.org">ACPO stack maintainers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <test_depend>python3-pytest</test_depend>
 

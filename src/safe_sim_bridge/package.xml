@@ -7,6 +7,8 @@
   <maintainer email="maintainers@acpo-stack.org">ACPO stack maintainers</maintainer>
   <license>Apache-2.0</license>
   <depend>acpo_msgs_py</depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <!-- torch, mujoco, gymnasium and safetensors come from requirements.txt (pip), as the
        Jazzy guide on Python packages recommends; rosdep has no pinned keys for them. -->
   <exec_depend>python3-numpy</exec_depend>

@@ -25,5 +25,5 @@ setup(
     ),
     license="Apache-2.0",
     extras_require={"test": ["pytest"]},
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": ["sim_node = safe_sim_bridge.sim_node:main"]},
 )

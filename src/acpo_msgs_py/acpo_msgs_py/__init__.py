@@ -1,8 +1,13 @@
 """The topic contract of the ACPO stack (``docs/architecture.md`` §3).
 
-This package is the one place that gives stock ROS message types our meaning. For now it holds
-the topic names and their message types; the QoS profiles and the array codecs arrive with the
-ROS node graph. It imports no ROS itself, so the names can be used anywhere.
+This package is the one place that gives stock ROS message types our meaning:
+
+* :mod:`acpo_msgs_py.topics`: topic names, types, QoS names and layouts (imports no ROS);
+* :mod:`acpo_msgs_py.qos`: the QoS profiles;
+* :mod:`acpo_msgs_py.codec`: one encode/decode pair per message kind, numpy in and out;
+* :mod:`acpo_msgs_py.params`: config dataclasses declared as ROS parameters and read back.
+
+Only the topic table is imported here, so ``import acpo_msgs_py`` needs no ROS install.
 """
 
 from acpo_msgs_py.topics import DEFAULT_NAMESPACE, TOPICS, Topic, resolve

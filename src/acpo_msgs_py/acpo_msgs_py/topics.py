@@ -13,18 +13,67 @@ class Topic(NamedTuple):
     name: str
     msg_type: str
     direction: str
+    qos: str  # a key of acpo_msgs_py.qos.PROFILES
+    layout: str
 
 
 TOPICS: dict[str, Topic] = {
-    "observation": Topic("sim/observation", "std_msgs/msg/Float32MultiArray", "sim -> executor"),
-    "action": Topic("executor/action", "std_msgs/msg/Float32MultiArray", "executor -> sim"),
-    "reward": Topic("sim/reward", "std_msgs/msg/Float32MultiArray", "sim -> anyone"),
-    "cost": Topic("sim/cost", "std_msgs/msg/Float32MultiArray", "sim -> anyone"),
-    "transitions": Topic("sim/transitions", "std_msgs/msg/Float32MultiArray", "sim -> learner"),
-    "episodes": Topic("sim/episodes", "diagnostic_msgs/msg/DiagnosticArray", "sim -> anyone"),
-    "policy": Topic("learner/policy", "std_msgs/msg/UInt8MultiArray", "learner -> executor"),
+    "observation": Topic(
+        "sim/observation",
+        "std_msgs/msg/Float32MultiArray",
+        "sim -> executor",
+        "stream",
+        "[1 header, N env, obs_dim obs]",
+    ),
+    "action": Topic(
+        "executor/action",
+        "std_msgs/msg/Float32MultiArray",
+        "executor -> sim",
+        "stream",
+        "[1 header, N env, act_dim+1 'action:A,logp:1']",
+    ),
+    "reward": Topic(
+        "sim/reward",
+        "std_msgs/msg/Float32MultiArray",
+        "sim -> anyone",
+        "inspection",
+        "[1 header, N env]",
+    ),
+    "cost": Topic(
+        "sim/cost",
+        "std_msgs/msg/Float32MultiArray",
+        "sim -> anyone",
+        "inspection",
+        "[1 header, N env, K cost]",
+    ),
+    "transitions": Topic(
+        "sim/transitions",
+        "std_msgs/msg/Float32MultiArray",
+        "sim -> learner",
+        "transitions",
+        "[1 header, T step, N env, 'obs:D,next_obs:D,action:A,logp:1,reward:1,cost:K,"
+        "terminated:1,truncated:1']",
+    ),
+    "episodes": Topic(
+        "sim/episodes",
+        "diagnostic_msgs/msg/DiagnosticArray",
+        "sim -> anyone",
+        "inspection",
+        "one status 'acpo/episode' per episode: sim, env, policy, return, length, cost/<name>",
+    ),
+    "policy": Topic(
+        "learner/policy",
+        "std_msgs/msg/UInt8MultiArray",
+        "learner -> executor, sim",
+        "latched",
+        "safetensors bytes; label 'acpo/1 kind=policy version=V format=safetensors sha256=H'",
+    ),
     "metrics": Topic(
-        "learner/metrics", "diagnostic_msgs/msg/DiagnosticArray", "learner -> anyone"
+        "learner/metrics",
+        "diagnostic_msgs/msg/DiagnosticArray",
+        "learner -> anyone",
+        "inspection",
+        "one status 'acpo_learner/epoch' per epoch: every update() statistic",
     ),
 }
 

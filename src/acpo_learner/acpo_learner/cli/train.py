@@ -15,9 +15,9 @@ from acpo_learner.algos import ALGORITHMS, get_algorithm
 from acpo_learner.runner import RunConfig, train
 
 
-def build_parser(algo: str) -> argparse.ArgumentParser:
+def build_parser(algo: str, prog: str = "acpo-train") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="acpo-train",
+        prog=prog,
         description="Train a constrained RL algorithm on a safety task (offline runner).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -40,13 +40,13 @@ def build_parser(algo: str) -> argparse.ArgumentParser:
     return parser
 
 
-def parse(argv: list[str] | None = None):
+def parse(argv: list[str] | None = None, prog: str = "acpo-train"):
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument(
         "--algorithm", "--algo", dest="algorithm", default="acpo", choices=sorted(ALGORITHMS)
     )
     known, _ = pre.parse_known_args(argv)
-    args = build_parser(known.algorithm).parse_args(argv)
+    args = build_parser(known.algorithm, prog).parse_args(argv)
     run = config_lib.from_arguments(RunConfig, args)
     algo_config = config_lib.from_arguments(get_algorithm(run.algorithm).config_class, args)
     return run, algo_config
@@ -68,12 +68,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 130
     if records:
-        last = records[-1]
-        print(
-            f"done: epoch {last['epoch']}  EpRet {last['episode/return']:.1f}  "
-            f"EpCost {last.get('episode/cost', float('nan')):.2f}  run dir {run.run_dir}"
-        )
+        print_summary(records[-1], run.run_dir)
     return 0
+
+
+def print_summary(last: dict, run_dir: str) -> None:
+    print(
+        f"done: epoch {last['epoch']}  EpRet {last['episode/return']:.1f}  "
+        f"EpCost {last.get('episode/cost', float('nan')):.2f}  run dir {run_dir}"
+    )
 
 
 if __name__ == "__main__":

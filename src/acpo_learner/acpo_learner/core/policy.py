@@ -83,3 +83,41 @@ class Policy:
         actor_state = {k[len("actor.") :]: v for k, v in tensors.items() if k.startswith("actor.")}
         self.actor.load_state_dict(actor_state)
         self.set_normalizer(tensors["obs_mean"], tensors["obs_inv_std"])
+
+    # ------------------------------------------------------------ as a policy message
+    def to_message_parts(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+        """Tensors (numpy) and string metadata for a policy message: everything an executor
+        needs to rebuild this policy, and the run seed it reseeds its sampling with."""
+        tensors = {k: v.numpy() for k, v in self.export().items()}
+        metadata = {
+            "obs_dim": str(self.obs_dim),
+            "act_dim": str(self.act_dim),
+            "hidden": ",".join(str(h) for h in self.hidden),
+            "obs_clip": repr(float(self.obs_clip)),
+            "seed": str(int(seed)),
+        }
+        return tensors, metadata
+
+    @classmethod
+    def from_message_parts(
+        cls, tensors: dict[str, np.ndarray], metadata: dict[str, str]
+    ) -> tuple[Policy, int]:
+        """Inverse of :meth:`to_message_parts`: ``(policy, run seed)``. Raises ``ValueError``
+        on missing/invalid metadata or tensors of the wrong shape."""
+        try:
+            obs_dim, act_dim = int(metadata["obs_dim"]), int(metadata["act_dim"])
+            hidden = tuple(int(h) for h in metadata["hidden"].split(",") if h)
+            obs_clip, seed = float(metadata["obs_clip"]), int(metadata["seed"])
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"policy metadata is incomplete or invalid: {err}") from None
+        if min(obs_dim, act_dim, *hidden) < 1 or len(hidden) > 16 or max(hidden) > 65536:
+            raise ValueError("policy metadata has implausible sizes")
+        policy = cls(obs_dim, act_dim, hidden, obs_clip)
+        for key in ("obs_mean", "obs_inv_std"):
+            if key not in tensors or tuple(tensors[key].shape) != (obs_dim,):
+                raise ValueError(f"policy tensor {key!r} is missing or not of shape ({obs_dim},)")
+        try:
+            policy.load_export({k: torch.from_numpy(v.copy()) for k, v in tensors.items()})
+        except (KeyError, RuntimeError) as err:
+            raise ValueError(f"policy tensors do not match the metadata: {err}") from None
+        return policy, seed

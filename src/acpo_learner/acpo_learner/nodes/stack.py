@@ -1,0 +1,132 @@
+"""``acpo-stack`` (also ``ros2 run acpo_learner stack``): the whole graph in one process.
+
+The sim node, the policy executor and the learner node, composed on one
+``MultiThreadedExecutor`` and talking over the same topics as the three-process graph. The
+flags are those of ``acpo-train`` (every run and algorithm field), plus ``--namespace``; ROS
+arguments after ``--ros-args`` are honoured too. This is what ``make train`` runs. Ctrl-C stops
+every node and leaves a final checkpoint of the last completed epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.parameter import Parameter
+
+from acpo_learner import config as config_lib
+from acpo_learner.algos import OnPolicyConfig
+from acpo_learner.nodes.learner_node import NOT_LEARNER, LearnerNode
+from acpo_learner.nodes.policy_executor import PolicyExecutor
+from acpo_learner.runner import RunConfig
+from acpo_msgs_py import DEFAULT_NAMESPACE
+from safe_sim_bridge.sim_node import SimNode
+
+
+def _parameters(values: dict[str, Any]) -> list[Parameter]:
+    return [
+        Parameter(k, value=list(v) if isinstance(v, tuple | list) else v)
+        for k, v in values.items()
+    ]
+
+
+def node_parameters(run: RunConfig, algo_config: OnPolicyConfig) -> dict[str, list[Parameter]]:
+    """The parameter overrides of each node for one training run (consistent by build)."""
+    run_values = {k: v for k, v in config_lib.to_dict(run).items() if k not in NOT_LEARNER}
+    steps = algo_config.steps_per_epoch
+    return {
+        "sim": _parameters(
+            {
+                "task": run.task,
+                "num_envs": run.num_envs,
+                "seed": run.seed,
+                "clip_actions": run.clip_actions,
+                "steps_per_epoch": steps,
+                "autostart": True,
+            }
+        ),
+        "executor": _parameters({"deterministic": False, "steps_per_epoch": steps}),
+        "learner": _parameters(
+            {**run_values, **config_lib.to_dict(algo_config), "autostart": True}
+        ),
+    }
+
+
+def run_stack(
+    run: RunConfig,
+    algo_config: OnPolicyConfig,
+    namespace: str = DEFAULT_NAMESPACE,
+    context: Context | None = None,
+    timeout_sec: float | None = None,
+    executor_class: type = MultiThreadedExecutor,
+) -> list[dict[str, Any]]:
+    """Train through the composed graph; return the learner's per-epoch records.
+
+    ``context`` must be initialised by the caller (tests use one per run); without it the
+    default context is used. Raises ``TimeoutError`` if training does not finish in time.
+    """
+    overrides = node_parameters(run, algo_config)
+    kwargs = {"namespace": namespace, "context": context}
+    learner = LearnerNode(parameter_overrides=overrides["learner"], **kwargs)
+    # The lock-step pair runs without parameter services: every entity costs the Python
+    # executor time on each wait, twice per vector step (bench/ros_throughput.py). Their
+    # parameters are all read-only and mirrored by the learner's.
+    lean = {**kwargs, "start_parameter_services": False}
+    executor_node = PolicyExecutor(parameter_overrides=overrides["executor"], **lean)
+    sim = SimNode(parameter_overrides=overrides["sim"], **lean)
+    nodes = [learner, executor_node, sim]
+    executor = executor_class(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        if learner.session is None:
+            raise RuntimeError("the learner node failed to configure (see its log)")
+        executor.spin_until_future_complete(learner.done, timeout_sec=timeout_sec)
+        if not learner.done.done():
+            raise TimeoutError(f"training did not finish within {timeout_sec} s")
+        return learner.records
+    finally:
+        learner.close()
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from acpo_learner.cli import train as train_cli
+
+    argv = sys.argv if argv is None else ["acpo-stack", *argv]
+    cli_args = rclpy.utilities.remove_ros_args(argv)[1:]
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    known, rest = pre.parse_known_args(cli_args)
+    try:
+        run, algo_config = train_cli.parse(rest, prog="acpo-stack")
+    except ValueError as error:
+        print(f"acpo-stack: error: {error}", file=sys.stderr)
+        return 2
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init(args=argv)
+    try:
+        records = run_stack(run, algo_config, known.namespace)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print(
+            "\nacpo-stack: interrupted; the last completed epoch is checkpointed in "
+            f"{run.run_dir}/checkpoints (continue with --resume true)",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        rclpy.try_shutdown()
+    if records:
+        train_cli.print_summary(records[-1], run.run_dir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,670 @@
+"""Encode/decode pairs for every message kind of the graph (``docs/architecture.md`` §3).
+
+All messages are stock ``std_msgs`` / ``diagnostic_msgs`` types. An array message is
+self-describing:
+
+* ``layout.dim[0]`` is a **label header**, a size-1 outer axis whose label carries the integers
+  that must not be rounded through float32, e.g.
+  ``acpo/1 kind=observation seq=42 policy=3 sim=0 step=17``. Because its size is 1 and its
+  stride is the total element count, a generic MultiArray reader still gets the right shape.
+* the other dimensions name the axes (``env``, ``obs``, ``step``, …); an axis of mixed columns
+  is labelled with its fields and widths, e.g. ``action:6,logp:1``.
+* ``data`` is the C-order float32 payload, moved in and out with one buffer copy (no Python loop
+  per element).
+
+Header integers: ``seq`` is the sim's vector-step counter (never reset, so loss and duplication
+show as gaps and repeats), ``policy`` the policy version (= learner epoch) the data belongs to,
+``sim`` the sim node's id and ``step`` the vector-step index within the epoch.
+
+Every ``decode_*`` either returns numpy arrays of the documented shapes or raises
+:class:`MessageError` naming the field: wrong schema version or kind, unknown or missing header
+keys, inconsistent layout, shapes other than the expected ones, non-finite values, flags other
+than 0/1, payloads that fail their sha256.
+"""
+
+from __future__ import annotations
+
+import array
+import hashlib
+import json
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
+
+SCHEMA = "acpo/1"
+MAX_LABEL = 512
+MAX_POLICY_BYTES = 256 * 1024 * 1024
+INT_KEYS = ("seq", "policy", "sim", "step")
+_INT_LIMIT = 2**63
+
+
+class MessageError(ValueError):
+    """A message that does not follow the contract; the text names the offending field."""
+
+
+class Header(NamedTuple):
+    """The integers of an array message (see the module docstring)."""
+
+    kind: str
+    seq: int = 0
+    policy: int = 0
+    sim: int = 0
+    step: int = 0
+
+    def label(self) -> str:
+        return f"{SCHEMA} kind={self.kind} " + " ".join(
+            f"{key}={int(getattr(self, key))}" for key in INT_KEYS
+        )
+
+
+_MESSAGE_CLASSES = {
+    "std_msgs/msg/Float32MultiArray": Float32MultiArray,
+    "std_msgs/msg/UInt8MultiArray": UInt8MultiArray,
+    "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
+}
+
+
+def message_class(type_name: str) -> type:
+    """The Python class of a contract message type (``pkg/msg/Type``)."""
+    return _MESSAGE_CLASSES[type_name]
+
+
+# ------------------------------------------------------------------ label parsing
+def _is_decimal(text: str) -> bool:
+    """ASCII digits only: ``str.isdigit`` alone also accepts e.g. '²', on which ``int`` fails."""
+    return text.isascii() and text.isdigit()
+
+
+def _check_int(name: str, value: int) -> int:
+    value = int(value)
+    if not 0 <= value < _INT_LIMIT:
+        raise MessageError(f"{name}={value} is outside [0, 2**63)")
+    return value
+
+
+def _parse_pairs(label: Any, field: str) -> dict[str, str]:
+    """``'acpo/1 k=v k=v'`` -> ``{k: v}`` after checking the schema token."""
+    if not isinstance(label, str):
+        raise MessageError(f"{field}: expected a string label")
+    if len(label) > MAX_LABEL:
+        raise MessageError(f"{field}: label longer than {MAX_LABEL} characters")
+    tokens = label.split(" ")
+    if not tokens or not tokens[0].startswith("acpo/"):
+        raise MessageError(f"{field}: not an ACPO header (expected it to start with {SCHEMA!r})")
+    if tokens[0] != SCHEMA:
+        raise MessageError(f"{field}: unsupported schema version {tokens[0]!r}, expected {SCHEMA}")
+    pairs: dict[str, str] = {}
+    for token in tokens[1:]:
+        key, sep, value = token.partition("=")
+        if not sep or not key:
+            raise MessageError(f"{field}: malformed header entry {token[:40]!r}")
+        if key in pairs:
+            raise MessageError(f"{field}: duplicate header key {key!r}")
+        pairs[key] = value
+    return pairs
+
+
+def _parse_int(pairs: dict[str, str], key: str, field: str) -> int:
+    text = pairs[key]
+    if not _is_decimal(text) or len(text) > 19:
+        raise MessageError(f"{field}: header {key}={text[:40]!r} is not a non-negative integer")
+    try:
+        return _check_int(f"{field}: header {key}", int(text))
+    except MessageError as err:
+        raise MessageError(str(err)) from None
+
+
+def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> Header:
+    """Parse and check an array message's label header of ``kind``."""
+    pairs = _parse_pairs(label, field)
+    expected = {"kind", *INT_KEYS}
+    if set(pairs) != expected:
+        missing, unknown = expected - set(pairs), set(pairs) - expected
+        raise MessageError(
+            f"{field}: header keys wrong (missing {sorted(missing)}, unknown {sorted(unknown)})"
+        )
+    if pairs["kind"] != kind:
+        raise MessageError(f"{field}: message kind {pairs['kind']!r}, expected {kind!r}")
+    return Header(kind, *(_parse_int(pairs, key, field) for key in INT_KEYS))
+
+
+def fields_label(fields: Sequence[tuple[str, int]]) -> str:
+    """``[("action", 6), ("logp", 1)]`` -> ``'action:6,logp:1'``."""
+    return ",".join(f"{name}:{width}" for name, width in fields)
+
+
+# ------------------------------------------------------------------ float32 arrays
+def _encode_array(header: Header, axes: Sequence[str], values: np.ndarray) -> Float32MultiArray:
+    data = np.ascontiguousarray(values, dtype=np.float32)
+    if data.ndim != len(axes):
+        raise ValueError(f"{header.kind}: expected {len(axes)} axes, got shape {data.shape}")
+    sizes = data.shape
+    strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
+    msg = Float32MultiArray()
+    dims = [MultiArrayDimension(label=header.label(), size=1, stride=data.size)]
+    dims += [
+        MultiArrayDimension(label=label, size=size, stride=stride)
+        for label, size, stride in zip(axes, sizes, strides, strict=True)
+    ]
+    msg.layout.dim = dims
+    msg.layout.data_offset = 0
+    msg.data = array.array("f", data.tobytes())
+    return msg
+
+
+def _decode_array(
+    msg: Any, kind: str, axes: Sequence[str | None], shape: Sequence[int | None]
+) -> tuple[Header, np.ndarray, list[str]]:
+    """Check the layout against ``axes`` (None: any label, checked by the caller) and
+    ``shape`` (None: any size); return the header, the array and the axis labels."""
+    if not isinstance(msg, Float32MultiArray):
+        raise MessageError(
+            f"{kind}: expected std_msgs/Float32MultiArray, got {type(msg).__name__}"
+        )
+    dims = list(msg.layout.dim)
+    if len(dims) != 1 + len(axes):
+        raise MessageError(f"{kind}: layout.dim has {len(dims)} entries, expected {1 + len(axes)}")
+    header = parse_header(dims[0].label, kind)
+    if msg.layout.data_offset != 0:
+        raise MessageError(f"{kind}: layout.data_offset is {msg.layout.data_offset}, expected 0")
+    sizes = [int(d.size) for d in dims[1:]]
+    labels = [str(d.label) for d in dims[1:]]
+    total = math.prod(sizes)
+    if dims[0].size != 1 or dims[0].stride != total:
+        raise MessageError(f"{kind}: layout.dim[0] must have size 1 and stride {total}")
+    for i, (d, label, want_label, want_size) in enumerate(
+        zip(dims[1:], labels, axes, shape, strict=True), start=1
+    ):
+        if want_label is not None and label != want_label:
+            raise MessageError(
+                f"{kind}: layout.dim[{i}].label is {label[:40]!r}, not {want_label!r}"
+            )
+        if want_size is not None and d.size != want_size:
+            raise MessageError(
+                f"{kind}: layout.dim[{i}] ({label[:40]}) has size {d.size}, expected {want_size}"
+            )
+        if d.stride != math.prod(sizes[i - 1 :]):
+            raise MessageError(f"{kind}: layout.dim[{i}].stride {d.stride} is not C-order")
+    data = np.frombuffer(msg.data, dtype=np.float32)
+    if data.size != total:
+        raise MessageError(f"{kind}: data has {data.size} values, layout says {total}")
+    return header, data.reshape(sizes), labels
+
+
+def _require_finite(kind: str, name: str, values: np.ndarray) -> None:
+    if not np.isfinite(values).all():
+        raise MessageError(f"{kind}: field {name!r} has non-finite values")
+
+
+def _parse_fields(kind: str, label: str, index: int) -> list[tuple[str, int]]:
+    fields = []
+    for part in label.split(","):
+        name, sep, width = part.partition(":")
+        if not sep or not name or not _is_decimal(width) or len(width) > 9:
+            raise MessageError(
+                f"{kind}: layout.dim[{index}].label {label[:60]!r} is not a field list"
+            )
+        fields.append((name, int(width)))
+    return fields
+
+
+def _split_fields(
+    kind: str,
+    values: np.ndarray,
+    label: str,
+    index: int,
+    expected: Sequence[tuple[str, int | None]],
+) -> dict[str, np.ndarray]:
+    """Split the last axis of ``values`` by its field-list label, checked against ``expected``
+    (names in order, widths where known)."""
+    fields = _parse_fields(kind, label, index)
+    names = [name for name, _ in fields]
+    if names != [name for name, _ in expected]:
+        raise MessageError(
+            f"{kind}: layout.dim[{index}] fields are {names}, expected {[n for n, _ in expected]}"
+        )
+    for (name, width), (_, want) in zip(fields, expected, strict=True):
+        if want is not None and width != want:
+            raise MessageError(f"{kind}: field {name!r} has width {width}, expected {want}")
+    if sum(width for _, width in fields) != values.shape[-1]:
+        raise MessageError(f"{kind}: field widths do not add up to layout.dim[{index}].size")
+    out, start = {}, 0
+    for name, width in fields:
+        out[name] = values[..., start : start + width]
+        start += width
+    return out
+
+
+def _flags(kind: str, name: str, values: np.ndarray) -> np.ndarray:
+    if not np.isin(values, (0.0, 1.0)).all():
+        raise MessageError(f"{kind}: field {name!r} must be 0 or 1")
+    return values.astype(bool)
+
+
+# ------------------------------------------------------------------ observation
+def encode_observation(obs: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
+    """Observations ``(N, obs_dim)`` of one vector step."""
+    return _encode_array(Header("observation", seq, policy, sim, step), ("env", "obs"), obs)
+
+
+def decode_observation(
+    msg: Any, num_envs: int | None = None, obs_dim: int | None = None
+) -> tuple[Header, np.ndarray]:
+    header, obs, _ = _decode_array(msg, "observation", ("env", "obs"), (num_envs, obs_dim))
+    _require_finite("observation", "obs", obs)
+    return header, obs
+
+
+# ------------------------------------------------------------------ action
+def encode_action(
+    action: np.ndarray, logp: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0
+):
+    """Actions ``(N, act_dim)`` and their log-probs ``(N,)``, echoing the observation's seq."""
+    action = np.asarray(action, np.float32)
+    values = np.concatenate([action, np.asarray(logp, np.float32).reshape(-1, 1)], axis=1)
+    label = fields_label([("action", action.shape[1]), ("logp", 1)])
+    return _encode_array(Header("action", seq, policy, sim, step), ("env", label), values)
+
+
+def decode_action(
+    msg: Any, num_envs: int | None = None, act_dim: int | None = None
+) -> tuple[Header, np.ndarray, np.ndarray]:
+    """-> header, action ``(N, act_dim)``, logp ``(N,)``."""
+    width = None if act_dim is None else act_dim + 1
+    header, values, labels = _decode_array(msg, "action", ("env", None), (num_envs, width))
+    parts = _split_fields("action", values, labels[1], 2, [("action", act_dim), ("logp", 1)])
+    _require_finite("action", "action", parts["action"])
+    _require_finite("action", "logp", parts["logp"])
+    return header, parts["action"], parts["logp"][:, 0]
+
+
+# ------------------------------------------------------------------ reward and cost
+def encode_reward(reward: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
+    """Per-step rewards ``(N,)`` (inspection stream)."""
+    return _encode_array(Header("reward", seq, policy, sim, step), ("env",), reward)
+
+
+def decode_reward(msg: Any, num_envs: int | None = None) -> tuple[Header, np.ndarray]:
+    header, reward, _ = _decode_array(msg, "reward", ("env",), (num_envs,))
+    _require_finite("reward", "reward", reward)
+    return header, reward
+
+
+def encode_cost(cost: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
+    """Per-step costs ``(N, K)`` (inspection stream)."""
+    return _encode_array(Header("cost", seq, policy, sim, step), ("env", "cost"), cost)
+
+
+def decode_cost(
+    msg: Any, num_envs: int | None = None, num_costs: int | None = None
+) -> tuple[Header, np.ndarray]:
+    header, cost, _ = _decode_array(msg, "cost", ("env", "cost"), (num_envs, num_costs))
+    _require_finite("cost", "cost", cost)
+    return header, cost
+
+
+# ------------------------------------------------------------------ transitions
+class TransitionChunk(NamedTuple):
+    """``T`` consecutive vector steps of one sim: obs/next_obs ``(T, N, obs_dim)``, action
+    ``(T, N, act_dim)``, logp/reward ``(T, N)``, cost ``(T, N, K)``, terminated/truncated
+    ``(T, N)`` bool. ``next_obs`` is the true final observation where an episode ended.
+    The header's ``seq`` and ``step`` are those of the first step."""
+
+    header: Header
+    obs: np.ndarray
+    next_obs: np.ndarray
+    action: np.ndarray
+    logp: np.ndarray
+    reward: np.ndarray
+    cost: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+    @property
+    def steps(self) -> int:
+        return self.obs.shape[0]
+
+
+_TRANSITION_FIELDS = (
+    "obs",
+    "next_obs",
+    "action",
+    "logp",
+    "reward",
+    "cost",
+    "terminated",
+    "truncated",
+)
+
+
+def encode_transitions(
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    action: np.ndarray,
+    logp: np.ndarray,
+    reward: np.ndarray,
+    cost: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    seq: int,
+    policy: int,
+    sim: int = 0,
+    step: int = 0,
+):
+    """Pack ``T`` vector steps (shapes as :class:`TransitionChunk`) into one message."""
+    t, n = np.shape(logp)
+    columns = [
+        np.asarray(obs, np.float32),
+        np.asarray(next_obs, np.float32),
+        np.asarray(action, np.float32),
+        np.asarray(logp, np.float32).reshape(t, n, 1),
+        np.asarray(reward, np.float32).reshape(t, n, 1),
+        np.asarray(cost, np.float32).reshape(t, n, -1),
+        np.asarray(terminated, np.float32).reshape(t, n, 1),
+        np.asarray(truncated, np.float32).reshape(t, n, 1),
+    ]
+    label = fields_label(
+        [(name, c.shape[-1]) for name, c in zip(_TRANSITION_FIELDS, columns, strict=True)]
+    )
+    values = np.concatenate(columns, axis=-1)
+    return _encode_array(
+        Header("transitions", seq, policy, sim, step), ("step", "env", label), values
+    )
+
+
+def decode_transitions(
+    msg: Any,
+    num_envs: int | None = None,
+    obs_dim: int | None = None,
+    act_dim: int | None = None,
+    num_costs: int | None = None,
+) -> TransitionChunk:
+    header, values, labels = _decode_array(
+        msg, "transitions", ("step", "env", None), (None, num_envs, None)
+    )
+    widths = (obs_dim, obs_dim, act_dim, 1, 1, num_costs, 1, 1)
+    parts = _split_fields(
+        "transitions", values, labels[2], 3, list(zip(_TRANSITION_FIELDS, widths, strict=True))
+    )
+    if parts["obs"].shape[-1] != parts["next_obs"].shape[-1]:
+        raise MessageError("transitions: fields 'obs' and 'next_obs' differ in width")
+    for name in _TRANSITION_FIELDS[:6]:
+        _require_finite("transitions", name, parts[name])
+    if values.shape[0] == 0:
+        raise MessageError("transitions: a chunk must hold at least one step")
+    return TransitionChunk(
+        header=header,
+        obs=parts["obs"],
+        next_obs=parts["next_obs"],
+        action=parts["action"],
+        logp=parts["logp"][..., 0],
+        reward=parts["reward"][..., 0],
+        cost=parts["cost"],
+        terminated=_flags("transitions", "terminated", parts["terminated"][..., 0]),
+        truncated=_flags("transitions", "truncated", parts["truncated"][..., 0]),
+    )
+
+
+# ------------------------------------------------------------------ diagnostics helpers
+def _number(value: float) -> str:
+    return repr(float(value))
+
+
+def _status_values(status: Any, kind: str) -> dict[str, str]:
+    values: dict[str, str] = {}
+    for kv in status.values:
+        if kv.key in values:
+            raise MessageError(f"{kind}: duplicate key {kv.key!r}")
+        values[kv.key] = kv.value
+    if values.get("schema") != SCHEMA:
+        raise MessageError(
+            f"{kind}: value 'schema' is {values.get('schema', '<missing>')[:20]!r}, "
+            f"expected {SCHEMA!r}"
+        )
+    return values
+
+
+def _float(values: dict[str, str], key: str, kind: str, finite: bool = True) -> float:
+    try:
+        number = float(values[key])
+    except KeyError:
+        raise MessageError(f"{kind}: missing value {key!r}") from None
+    except ValueError:
+        raise MessageError(f"{kind}: value {key!r} is not a number") from None
+    if finite and not math.isfinite(number):
+        raise MessageError(f"{kind}: value {key!r} is not finite")
+    return number
+
+
+def _int(values: dict[str, str], key: str, kind: str) -> int:
+    text = values.get(key)
+    if text is None:
+        raise MessageError(f"{kind}: missing value {key!r}")
+    if not _is_decimal(text) or len(text) > 19:
+        raise MessageError(f"{kind}: value {key!r} is not a non-negative integer")
+    return _check_int(f"{kind}: value {key!r}", int(text))
+
+
+# ------------------------------------------------------------------ episodes
+class EpisodeRecord(NamedTuple):
+    """One finished episode: sim id, env index, policy version, return, length, costs (K,)."""
+
+    sim: int
+    env: int
+    policy: int
+    ret: float
+    length: int
+    cost: tuple[float, ...]
+
+
+EPISODE_STATUS = "acpo/episode"
+
+
+def encode_episodes(episodes: Sequence[EpisodeRecord], cost_names: Sequence[str], stamp=None):
+    """One ``DiagnosticStatus`` per finished episode (``cost/<name>`` per constraint)."""
+    msg = DiagnosticArray()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    for ep in episodes:
+        if len(ep.cost) != len(cost_names):
+            raise ValueError(f"episode has {len(ep.cost)} costs for {len(cost_names)} names")
+        values = [
+            KeyValue(key="schema", value=SCHEMA),
+            KeyValue(key="sim", value=str(int(ep.sim))),
+            KeyValue(key="env", value=str(int(ep.env))),
+            KeyValue(key="policy", value=str(int(ep.policy))),
+            KeyValue(key="return", value=_number(ep.ret)),
+            KeyValue(key="length", value=str(int(ep.length))),
+        ]
+        values += [
+            KeyValue(key=f"cost/{name}", value=_number(c))
+            for name, c in zip(cost_names, ep.cost, strict=True)
+        ]
+        msg.status.append(
+            DiagnosticStatus(
+                level=DiagnosticStatus.OK,
+                name=EPISODE_STATUS,
+                message=f"return {float(ep.ret):.3f} length {int(ep.length)}",
+                hardware_id=f"sim_{int(ep.sim)}",
+                values=values,
+            )
+        )
+    return msg
+
+
+def decode_episodes(msg: Any, cost_names: Sequence[str] | None = None) -> list[EpisodeRecord]:
+    """-> the episodes; with ``cost_names`` the cost keys must be exactly those."""
+    kind = "episodes"
+    if not isinstance(msg, DiagnosticArray):
+        raise MessageError(f"{kind}: expected diagnostic_msgs/DiagnosticArray")
+    out = []
+    for i, status in enumerate(msg.status):
+        if status.name != EPISODE_STATUS:
+            raise MessageError(f"{kind}: status[{i}].name is {status.name[:40]!r}")
+        values = _status_values(status, f"{kind}: status[{i}]")
+        names = [k[len("cost/") :] for k in values if k.startswith("cost/")]
+        if cost_names is not None and names != list(cost_names):
+            raise MessageError(f"{kind}: status[{i}] costs {names}, expected {list(cost_names)}")
+        known = {"schema", "sim", "env", "policy", "return", "length"}
+        unknown = set(values) - known - {f"cost/{n}" for n in names}
+        if unknown:
+            raise MessageError(f"{kind}: status[{i}] unknown keys {sorted(unknown)}")
+        where = f"{kind}: status[{i}]"
+        out.append(
+            EpisodeRecord(
+                sim=_int(values, "sim", where),
+                env=_int(values, "env", where),
+                policy=_int(values, "policy", where),
+                ret=_float(values, "return", where),
+                length=_int(values, "length", where),
+                cost=tuple(_float(values, f"cost/{n}", where) for n in names),
+            )
+        )
+    return out
+
+
+# ------------------------------------------------------------------ metrics
+METRICS_STATUS = "acpo_learner/epoch"
+
+
+class Metrics(NamedTuple):
+    epoch: int
+    policy: int
+    values: dict[str, float]
+
+
+def encode_metrics(
+    stats: dict[str, float], epoch: int, policy: int, hardware_id: str = "", stamp=None
+):
+    """One ``DiagnosticStatus`` per epoch: every statistic as a ``KeyValue`` (repr floats,
+    exact on decode). Statistics may be non-finite: they are diagnostics, not training data."""
+    reserved = sorted({"schema", "epoch", "policy"} & set(stats))
+    if reserved:
+        raise ValueError(f"statistics may not be named {reserved} (reserved metrics keys)")
+    msg = DiagnosticArray()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    values = [
+        KeyValue(key="schema", value=SCHEMA),
+        KeyValue(key="epoch", value=str(int(epoch))),
+        KeyValue(key="policy", value=str(int(policy))),
+    ]
+    values += [KeyValue(key=key, value=_number(v)) for key, v in stats.items()]
+    msg.status.append(
+        DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=METRICS_STATUS,
+            message=f"epoch {int(epoch)}",
+            hardware_id=hardware_id,
+            values=values,
+        )
+    )
+    return msg
+
+
+def decode_metrics(msg: Any) -> Metrics:
+    kind = "metrics"
+    if not isinstance(msg, DiagnosticArray):
+        raise MessageError(f"{kind}: expected diagnostic_msgs/DiagnosticArray")
+    if len(msg.status) != 1 or msg.status[0].name != METRICS_STATUS:
+        raise MessageError(f"{kind}: expected exactly one status named {METRICS_STATUS!r}")
+    values = _status_values(msg.status[0], kind)
+    stats = {
+        key: _float(values, key, kind, finite=False)
+        for key in values
+        if key not in ("schema", "epoch", "policy")
+    }
+    return Metrics(_int(values, "epoch", kind), _int(values, "policy", kind), stats)
+
+
+# ------------------------------------------------------------------ policy
+class PolicyMessage(NamedTuple):
+    """A decoded policy: its version, sha256 (hex), tensors and string metadata."""
+
+    version: int
+    sha256: str
+    tensors: dict[str, np.ndarray]
+    metadata: dict[str, str]
+
+
+POLICY_FORMAT = "safetensors"
+
+
+def encode_policy(tensors: dict[str, np.ndarray], version: int, metadata: dict[str, str]):
+    """Safetensors payload (never pickle) in a ``UInt8MultiArray``; the one dimension's label
+    carries ``acpo/1 kind=policy version=V format=safetensors sha256=<hex>``."""
+    from safetensors.numpy import save
+
+    arrays = {k: np.asarray(v) for k, v in tensors.items()}
+    # reshape: np.ascontiguousarray returns at least 1-d, which would turn scalars into (1,)
+    payload = save(
+        {k: np.ascontiguousarray(v).reshape(v.shape) for k, v in arrays.items()}, metadata=metadata
+    )
+    digest = hashlib.sha256(payload).hexdigest()
+    label = f"{SCHEMA} kind=policy version={int(version)} format={POLICY_FORMAT} sha256={digest}"
+    msg = UInt8MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(payload), stride=len(payload))]
+    msg.data = payload
+    return msg
+
+
+def decode_policy_header(msg: Any) -> tuple[int, str]:
+    """Check the policy message's layout and header; return ``(version, sha256)`` without
+    touching the payload (what a sim node needs to follow the policy version)."""
+    kind = "policy"
+    if not isinstance(msg, UInt8MultiArray):
+        raise MessageError(f"{kind}: expected std_msgs/UInt8MultiArray, got {type(msg).__name__}")
+    dims = list(msg.layout.dim)
+    if len(dims) != 1:
+        raise MessageError(f"{kind}: layout.dim has {len(dims)} entries, expected 1")
+    pairs = _parse_pairs(dims[0].label, f"{kind}: layout.dim[0].label")
+    expected = {"kind", "version", "format", "sha256"}
+    if set(pairs) != expected:
+        raise MessageError(f"{kind}: header keys {sorted(pairs)}, expected {sorted(expected)}")
+    if pairs["kind"] != kind:
+        raise MessageError(f"{kind}: message kind {pairs['kind']!r}, expected 'policy'")
+    if pairs["format"] != POLICY_FORMAT:
+        raise MessageError(f"{kind}: payload format {pairs['format'][:40]!r} is not supported")
+    digest = pairs["sha256"]
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        raise MessageError(f"{kind}: header sha256 is not a hex digest")
+    version = _parse_int(pairs, "version", f"{kind}: layout.dim[0].label")
+    if dims[0].size != len(msg.data) or dims[0].stride != len(msg.data):
+        raise MessageError(f"{kind}: layout.dim[0] size/stride do not match the payload length")
+    if dims[0].size > MAX_POLICY_BYTES:
+        raise MessageError(f"{kind}: payload larger than {MAX_POLICY_BYTES} bytes")
+    return version, digest
+
+
+def decode_policy(msg: Any) -> PolicyMessage:
+    """Verify the sha256 and parse the safetensors payload (no pickle, no code execution)."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load
+
+    version, digest = decode_policy_header(msg)
+    payload = bytes(msg.data)
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise MessageError("policy: payload sha256 does not match the header")
+    try:
+        tensors = load(payload)
+        metadata = _safetensors_metadata(payload)
+    except (SafetensorError, ValueError, TypeError, KeyError) as err:
+        raise MessageError(f"policy: payload is not a valid safetensors file ({err})") from None
+    for name, tensor in tensors.items():
+        if tensor.dtype.kind == "f" and not np.isfinite(tensor).all():
+            raise MessageError(f"policy: tensor {name!r} has non-finite values")
+    return PolicyMessage(version, digest, tensors, metadata)
+
+
+def _safetensors_metadata(payload: bytes) -> dict[str, str]:
+    """The ``__metadata__`` string map of a safetensors header (a JSON object)."""
+    size = int.from_bytes(payload[:8], "little")
+    header = json.loads(payload[8 : 8 + size])
+    metadata = header.get("__metadata__", {}) or {}
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
+        raise ValueError("metadata must map strings to strings")
+    return dict(metadata)
