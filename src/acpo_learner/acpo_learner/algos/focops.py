@@ -1,0 +1,118 @@
+"""FOCOPS: First-Order Constrained Optimization in Policy Space, OmniSafe variant
+(``docs/algorithms.md`` §6).
+
+Zhang, Vuong & Ross (2020), "First Order Constrained Optimization in Policy Space". Two stages
+per epoch:
+
+1. the cost multiplier ν takes one optimizer step on ℓ(ν) = −ν(Ĵ_c − b) and is projected onto
+   [0, ν_max] (Adam, lr 0.035, ν₀ = 0.001, ν_max = 2);
+2. the policy is fitted to the non-parametric optimum of the constrained KL-regularised problem
+   by minimising, per minibatch B of the PPO loop (§1.4, 40 passes, KL stop 0.02),
+
+       Â^F_t = (Â_t − ν Â^c_t) / (1 + ν),   k_t = KL(π_θ(·|s_t) || π_old(·|s_t)),
+       Loss(θ; B) = 1/|B| Σ_t (k_t − r_t Â^F_t / λ_T) · 1[k_t ≤ η],
+
+   with temperature λ_T (OmniSafe's ``focops_lam``, *not* the cost multiplier) and per-state
+   threshold η; the indicator uses the detached k_t, so states that already moved more than η
+   drop out. No ratio clipping.
+
+**DECISION** (§6): OmniSafe's variant — Adam on ν and the (1 + ν)-normalised advantage;
+``focops_nu_optimizer = sgd`` (with ``nu_lr = 0.01``) and ``focops_adv_norm = false`` give the
+original FOCOPS code's plain ν ← clip(ν + lr(Ĵ_c − b), 0, 2) and Â − νÂ^c. Without a finished
+episode the ν step is skipped (§1.3). Epoch order: rollout → Ĵ_c → ν step → snapshot π_old →
+PPO loop → LR step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval
+from acpo_learner.algos.lagrange import Lagrange, combined_advantage
+from acpo_learner.config import option
+from acpo_learner.core.networks import gaussian_kl
+
+
+@dataclass(frozen=True)
+class FOCOPSConfig(OnPolicyConfig):
+    """FOCOPS hyperparameters (algorithms.md §1.6, §6); the rest as the shared table."""
+
+    focops_lam: float = option(1.5, "temperature lambda_T of the FOCOPS loss", low=0.0)
+    focops_eta: float = option(0.02, "per-state KL(new||old) threshold eta of the mask", low=0.0)
+    nu_init: float = option(0.001, "initial cost multiplier nu_0", low=0.0)
+    nu_lr: float = option(0.035, "cost multiplier learning rate", low=0.0)
+    nu_max: float = option(2.0, "upper bound of the cost multiplier nu", low=0.0)
+    focops_nu_optimizer: str = option(
+        "adam",
+        "nu optimizer ('sgd' = original FOCOPS: nu += lr (J_c - b))",
+        choices=Lagrange.OPTIMIZERS,
+    )
+    focops_adv_norm: bool = option(True, "divide A - nu A_c by (1 + nu) (OmniSafe)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.focops_lam <= 0.0:
+            raise ValueError("focops_lam must be positive (it divides the advantage term)")
+        if self.nu_init > self.nu_max:
+            raise ValueError(f"nu_init={self.nu_init} exceeds nu_max={self.nu_max}")
+
+
+def focops_actor_loss(
+    mb: Batch, pe: PolicyEval, nu: torch.Tensor, temperature: float, eta: float, adv_norm: bool
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Loss_FOCOPS on a minibatch (§6); ``nu (1,)`` is fixed during the loop."""
+    if adv_norm:
+        adv = combined_advantage(mb.adv_r, mb.adv_c, nu)
+    else:
+        adv = mb.adv_r - mb.adv_c @ nu
+    kl_new_old = gaussian_kl(pe.mean, pe.log_std, mb.mean_old, mb.log_std_old)  # (B,)
+    keep = (kl_new_old.detach() <= eta).to(adv.dtype)
+    loss = ((kl_new_old - pe.ratio * adv / temperature) * keep).mean()
+    return loss, {
+        "focops/masked_fraction": 1.0 - keep.mean(),
+        "focops/kl_new_old": kl_new_old.detach().mean(),
+    }
+
+
+class FOCOPS(Algorithm):
+    """FOCOPS with a single constraint and an Adam-driven multiplier ν (§6)."""
+
+    name = "focops"
+    config_class = FOCOPSConfig
+    multi_constraint = False
+
+    def __init__(self, config: FOCOPSConfig, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, *args, **kwargs)
+        self.multiplier = Lagrange(
+            1, config.nu_init, config.nu_lr, config.focops_nu_optimizer, upper=config.nu_max
+        )
+
+    def _update(self) -> dict[str, float]:
+        cfg, core = self.config, self.core
+        # §6: rollout done; Ĵ_c from the window; ν step (skipped without a finished episode).
+        ctx = core.context()
+        if ctx.jc_valid:
+            self.multiplier.update(ctx.jc - ctx.limits)
+        nu = self.multiplier.value
+        nu_t = torch.as_tensor(nu, dtype=torch.float32)
+        batch, stats = core.prepare_batch()  # snapshot of π_old
+
+        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return focops_actor_loss(
+                mb, pe, nu_t, cfg.focops_lam, cfg.focops_eta, cfg.focops_adv_norm
+            )
+
+        stats.update(core.policy_loop(batch, loss))
+        stats["focops/nu"] = float(nu[0])
+        stats["focops/nu_skipped"] = float(not ctx.jc_valid)
+        stats.update(core.finish_epoch(ctx))
+        return stats
+
+    def algorithm_state(self) -> dict[str, Any]:
+        return {"multiplier": self.multiplier.state_dict()}
+
+    def load_algorithm_state(self, state: dict[str, Any]) -> None:
+        self.multiplier.load_state_dict(state["multiplier"])

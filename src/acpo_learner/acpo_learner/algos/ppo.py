@@ -1,0 +1,58 @@
+"""PPO: the unconstrained reference (``docs/algorithms.md`` §8).
+
+Schulman et al. (2017), "Proximal Policy Optimization Algorithms". The actor maximises the
+clipped surrogate
+
+    S_r(θ; B) = mean_B min(r_t Â_t, clip(r_t, 1 − ε, 1 + ε) Â_t),
+
+i.e. minimises Loss = −S_r, in the shared PPO loop (§1.4: 40 passes, KL early stop 0.02). The
+cost is ignored by the update (its critics are not trained) but EpCost is still logged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from acpo_learner.algos.base import (
+    Algorithm,
+    Batch,
+    OnPolicyConfig,
+    PolicyEval,
+    clipped_reward_surrogate,
+)
+
+
+@dataclass(frozen=True)
+class PPOConfig(OnPolicyConfig):
+    """PPO hyperparameters: exactly the shared table of algorithms.md §1.6."""
+
+
+def ppo_actor_loss(
+    mb: Batch, pe: PolicyEval, clip: float
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Loss_PPO = −S_r(θ; B) on a minibatch."""
+    s_r = clipped_reward_surrogate(pe.ratio, mb.adv_r, clip)
+    return -s_r, {"ppo/reward_surrogate": s_r.detach()}
+
+
+class PPO(Algorithm):
+    """Unconstrained PPO; ``uses_cost = False`` keeps the cost critics untrained."""
+
+    name = "ppo"
+    config_class = PPOConfig
+    uses_cost = False
+
+    def _update(self) -> dict[str, float]:
+        cfg, core = self.config, self.core
+        # §8: rollout done → batch → PPO loop with −S_r → LR step.
+        ctx = core.context()
+        batch, stats = core.prepare_batch()
+
+        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return ppo_actor_loss(mb, pe, cfg.clip)
+
+        stats.update(core.policy_loop(batch, loss))
+        stats.update(core.finish_epoch(ctx))
+        return stats

@@ -1,0 +1,95 @@
+"""PPO-Lag: Lagrangian PPO, OmniSafe variant (``docs/algorithms.md`` §3).
+
+Ray, Achiam & Amodei (2019), "Benchmarking Safe Exploration in Deep Reinforcement Learning";
+OmniSafe's ``PPOLag``. Once per epoch, before the policy loop, each multiplier takes one Adam
+step (lr 0.035) on ℓ(λ) = −λ(Ĵ_c − b) and is projected onto [0, ∞). The actor then minimises a
+single PPO clip on the combined advantage
+
+    Â^L = (Â − Σ_k λ_k Â^c_k) / (1 + Σ_k λ_k),
+    Loss(θ; B) = −mean_B min(r_t Â^L_t, clip(r_t, 1 − ε, 1 + ε) Â^L_t),
+
+whose gradient inside the clip range is (−∇S_r + Σ_k λ_k ∇S^plain_c,k) / (1 + Σ_k λ_k).
+Epoch order: rollout → Ĵ_c → λ step → PPO loop (§1.4) → LR step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from acpo_learner.algos.base import (
+    Algorithm,
+    Batch,
+    OnPolicyConfig,
+    PolicyEval,
+    clipped_reward_surrogate,
+    suffix,
+)
+from acpo_learner.algos.lagrange import Lagrange, combined_advantage
+from acpo_learner.config import option
+
+
+@dataclass(frozen=True)
+class PPOLagConfig(OnPolicyConfig):
+    """PPO-Lag hyperparameters (algorithms.md §1.6, §3); the rest as the shared table."""
+
+    lambda_init: float = option(0.001, "initial multiplier lambda_0", low=0.0)
+    lambda_lr: float = option(0.035, "multiplier learning rate", low=0.0)
+    lambda_optimizer: str = option(
+        "adam",
+        "multiplier optimizer ('sgd' = plain lambda += lr (J_c - b), SafePO #69)",
+        choices=Lagrange.OPTIMIZERS,
+    )
+
+
+def lagrangian_actor_loss(
+    mb: Batch, pe: PolicyEval, clip: float, lam: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """−S(θ; B) on the combined advantage Â^L, ``lam (K,)`` fixed during the loop (§3).
+
+    One PPO clip on Â^L (there is no separate cost clip); shared with CPPOPID (§4).
+    """
+    adv = combined_advantage(mb.adv_r, mb.adv_c, lam)
+    surrogate = clipped_reward_surrogate(pe.ratio, adv, clip)
+    return -surrogate, {"lagrange/surrogate": surrogate.detach()}
+
+
+class PPOLag(Algorithm):
+    """PPO-Lag with K ≥ 1 constraints, one Adam-driven multiplier each."""
+
+    name = "ppo_lag"
+    config_class = PPOLagConfig
+
+    def __init__(self, config: PPOLagConfig, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, *args, **kwargs)
+        self.multiplier = Lagrange(
+            self.core.num_costs, config.lambda_init, config.lambda_lr, config.lambda_optimizer
+        )
+
+    def _update(self) -> dict[str, float]:
+        cfg, core = self.config, self.core
+        # §3: rollout done; Ĵ_c from the window; λ step (skipped without a finished episode).
+        ctx = core.context()
+        if ctx.jc_valid:
+            self.multiplier.update(ctx.jc - ctx.limits)
+        lam = self.multiplier.value
+        lam_t = torch.as_tensor(lam, dtype=torch.float32)
+        batch, stats = core.prepare_batch()
+
+        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return lagrangian_actor_loss(mb, pe, cfg.clip, lam_t)
+
+        stats.update(core.policy_loop(batch, loss))
+        stats["lagrange/skipped"] = float(not ctx.jc_valid)
+        for i in range(core.num_costs):
+            stats[f"lagrange/lambda{suffix(i, core.num_costs)}"] = float(lam[i])
+        stats.update(core.finish_epoch(ctx))  # logs jc/violation = Ĵ_c − b
+        return stats
+
+    def algorithm_state(self) -> dict[str, Any]:
+        return {"multiplier": self.multiplier.state_dict()}
+
+    def load_algorithm_state(self, state: dict[str, Any]) -> None:
+        self.multiplier.load_state_dict(state["multiplier"])

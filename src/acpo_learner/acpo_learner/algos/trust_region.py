@@ -1,0 +1,186 @@
+"""Trust-region machinery shared by second-order methods (CPO, ``docs/algorithms.md`` §7).
+
+* :func:`conjugate_gradient`: solves ``H x = b`` for a symmetric positive-definite ``H`` known
+  only through its products ``v -> H v`` (Hestenes & Stiefel; as in TRPO, Schulman et al. 2015,
+  and CPO, Achiam et al. 2017).
+* :func:`gaussian_fisher_vector_product`: ``v -> (∇²_θ KL_D + damping I) v``, the Hessian of the
+  mean-over-states ``KL(π_old || π_θ)`` of the Gaussian actor at ``θ = θ_old`` (where it equals
+  the Fisher information), plus the damping term of §7 step 2.
+* Flat-parameter helpers: the actor's parameters as one vector, to read, write and
+  differentiate.
+* :func:`backtracking_line_search` with the acceptance rule :func:`accepts` of §7 step 6: a pure
+  function of a callable that evaluates the candidate ``θ_old + β^j Δθ``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import torch
+
+from acpo_learner.core.networks import GaussianActor, gaussian_kl
+
+FisherProduct = Callable[[torch.Tensor], torch.Tensor]
+
+
+# ---------------------------------------------------------------- flat parameters
+def flat_params(params: Sequence[torch.Tensor]) -> torch.Tensor:
+    """The parameters concatenated into one detached vector ``(P,)`` (a copy)."""
+    return torch.cat([p.detach().reshape(-1) for p in params])
+
+
+@torch.no_grad()
+def set_flat_params_(params: Sequence[torch.Tensor], flat: torch.Tensor) -> None:
+    """Write the vector ``flat (P,)`` back into ``params`` in place (inverse of flat_params)."""
+    sizes = [p.numel() for p in params]
+    if flat.numel() != sum(sizes):
+        raise ValueError(f"flat vector has {flat.numel()} entries for {sum(sizes)} parameters")
+    for p, chunk in zip(params, flat.split(sizes), strict=True):
+        p.copy_(chunk.view_as(p))
+
+
+def flat_grad(
+    output: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    retain_graph: bool | None = None,
+    create_graph: bool = False,
+) -> torch.Tensor:
+    """``∇_θ output`` as one vector ``(P,)`` (zeros for parameters ``output`` ignores).
+
+    ``retain_graph`` defaults to ``create_graph``, as in ``torch.autograd.grad``.
+    """
+    grads = torch.autograd.grad(
+        output,
+        list(params),
+        retain_graph=retain_graph,
+        create_graph=create_graph,
+        allow_unused=True,
+    )
+    return torch.cat(
+        [
+            (torch.zeros_like(p) if g is None else g).reshape(-1)
+            for g, p in zip(grads, params, strict=True)
+        ]
+    )
+
+
+# ---------------------------------------------------------------- conjugate gradient
+def conjugate_gradient(
+    fvp: FisherProduct, b: torch.Tensor, iters: int, residual_tol: float
+) -> torch.Tensor:
+    """Approximate ``H^{-1} b`` with at most ``iters`` conjugate-gradient iterations from 0.
+
+    Stops early once the squared residual ``‖b − H x‖²`` is below ``residual_tol`` (the
+    convention of the TRPO/CPO reference code). Unlike OmniSafe's version no ε is added to
+    the denominators: an exact solve (zero residual, or zero curvature along a direction) ends
+    the iteration instead of biasing the step.
+    """
+    x = torch.zeros_like(b)
+    r = b.clone()
+    p = b.clone()
+    rdotr = torch.dot(r, r)
+    for _ in range(iters):
+        if rdotr <= residual_tol:
+            break
+        z = fvp(p)
+        curvature = torch.dot(p, z)
+        if curvature <= 0.0:
+            break  # H is not positive definite along p (or p vanished): keep x so far
+        alpha = rdotr / curvature
+        x += alpha * p
+        r -= alpha * z
+        new_rdotr = torch.dot(r, r)
+        p = r + (new_rdotr / rdotr) * p
+        rdotr = new_rdotr
+    return x
+
+
+# ---------------------------------------------------------------- Fisher-vector product
+def gaussian_fisher_vector_product(
+    actor: GaussianActor,
+    obs: torch.Tensor,
+    mean_old: torch.Tensor,
+    log_std_old: torch.Tensor,
+    damping: float,
+) -> FisherProduct:
+    """``v -> (∇²_θ KL_D(θ) + damping I) v`` with ``KL_D`` the mean over ``obs (N, obs_dim)`` of
+    ``KL(π_old(·|s) || π_θ(·|s))`` (summed over action dims), differentiated twice at the
+    actor's current parameters (Pearlmutter's trick: one gradient graph, one backward per
+    product).
+
+    At ``θ = θ_old`` (CPO evaluates it there) this is the Fisher information of the Gaussian
+    policy: the first-order term of the KL vanishes, leaving ``Jᵀ diag(σ⁻², 2) J``. ``mean_old
+    (N, act_dim)`` and ``log_std_old (act_dim,)`` must be detached copies of π_old.
+    """
+    params = list(actor.parameters())
+    mean, log_std = actor(obs)
+    kl = gaussian_kl(mean_old.detach(), log_std_old.detach(), mean, log_std).mean()
+    grad_kl = flat_grad(kl, params, create_graph=True)
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        hv = flat_grad(torch.dot(grad_kl, v), params, retain_graph=True)
+        return hv + damping * v
+
+    return fvp
+
+
+# ---------------------------------------------------------------- line search
+class Candidate(NamedTuple):
+    """A line-search candidate measured on the batch, relative to ``θ_old``.
+
+    reward_improvement: ``S_r(θ) − S_r(θ_old)``; cost_change: ``S_c(θ) − S_c(θ_old)`` (in the
+    units of the cost check); kl: ``KL_D(π_old || π_θ)``.
+    """
+
+    reward_improvement: float
+    cost_change: float
+    kl: float
+
+
+class LineSearchResult(NamedTuple):
+    """accepted_index: 1-based backtrack index ``j + 1`` of the accepted step, 0 if none;
+    step_fraction: ``β^j`` of the accepted step, 0.0 if none; candidate: the accepted
+    candidate, or the last one tried if none was accepted; evaluations: candidates tried."""
+
+    accepted_index: int
+    step_fraction: float
+    candidate: Candidate | None
+    evaluations: int
+
+
+def accepts(
+    candidate: Candidate, max_kl: float, cost_tolerance: float, require_improvement: bool
+) -> bool:
+    """CPO's acceptance rule (§7 step 6): (i) everything finite, (ii) reward surrogate not
+    worse (only if ``require_improvement``), (iii) cost change ≤ ``cost_tolerance``, (iv)
+    ``KL ≤ max_kl``."""
+    if not all(math.isfinite(v) for v in candidate):
+        return False
+    if require_improvement and candidate.reward_improvement < 0.0:
+        return False
+    return candidate.cost_change <= cost_tolerance and candidate.kl <= max_kl
+
+
+def backtracking_line_search(
+    evaluate: Callable[[float], Candidate],
+    steps: int,
+    decay: float,
+    max_kl: float,
+    cost_tolerance: float,
+    require_improvement: bool,
+) -> LineSearchResult:
+    """Try the step fractions ``decay**j``, ``j = 0 … steps − 1``, and accept the first one
+    whose candidate ``evaluate(fraction)`` passes :func:`accepts`.
+
+    ``evaluate`` may move the parameters; restoring or setting the final ones is the caller's
+    job. No accepted step gives ``accepted_index = 0`` and ``step_fraction = 0.0`` (keep θ_old).
+    """
+    candidate: Candidate | None = None
+    for j in range(steps):
+        fraction = decay**j
+        candidate = evaluate(fraction)
+        if accepts(candidate, max_kl, cost_tolerance, require_improvement):
+            return LineSearchResult(j + 1, fraction, candidate, j + 1)
+    return LineSearchResult(0, 0.0, candidate, steps)
