@@ -602,7 +602,8 @@ def encode_policy(tensors: dict[str, np.ndarray], version: int, metadata: dict[s
     arrays = {k: np.asarray(v) for k, v in tensors.items()}
     # reshape: np.ascontiguousarray returns at least 1-d, which would turn scalars into (1,)
     payload = save(
-        {k: np.ascontiguousarray(v).reshape(v.shape) for k, v in arrays.items()}, metadata=metadata
+        {k: np.ascontiguousarray(v).reshape(v.shape) for k, v in arrays.items()},
+        metadata=metadata or None,  # safetensors 0.8 writes invalid JSON for ({}, metadata={})
     )
     digest = hashlib.sha256(payload).hexdigest()
     label = f"{SCHEMA} kind=policy version={int(version)} format={POLICY_FORMAT} sha256={digest}"

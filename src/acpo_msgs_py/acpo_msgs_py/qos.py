@@ -27,8 +27,12 @@ STREAM = _reliable(10)
 TRANSITIONS = _reliable(50)
 #: inspection streams and per-epoch metrics.
 INSPECTION = _reliable(10)
-#: the latest policy, for late joiners.
+#: the latest policy, for late joiners (the publisher keeps exactly one).
 LATCHED = _reliable(1, latched=True)
+#: the policy subscription: transient-local too, but with room for a few samples, so that
+#: a flood of rejected messages from another writer cannot evict the learner's one before it
+#: is taken (the reader's KEEP_LAST history is shared by all writers of the topic).
+LATCHED_READER = _reliable(10, latched=True)
 
 PROFILES: dict[str, QoSProfile] = {
     "stream": STREAM,
@@ -38,6 +42,8 @@ PROFILES: dict[str, QoSProfile] = {
 }
 
 
-def qos_for(key: str) -> QoSProfile:
-    """The QoS profile of topic ``key`` of :data:`acpo_msgs_py.topics.TOPICS`."""
-    return PROFILES[TOPICS[key].qos]
+def qos_for(key: str, reader: bool = False) -> QoSProfile:
+    """The QoS profile of topic ``key`` of :data:`acpo_msgs_py.topics.TOPICS` (``reader``: for
+    a subscription; only the latched policy differs, see :data:`LATCHED_READER`)."""
+    profile = PROFILES[TOPICS[key].qos]
+    return LATCHED_READER if reader and profile is LATCHED else profile
