@@ -1,5 +1,6 @@
 # Quick start:
-#   make train   installs everything into .venv and trains ACPO (see TRAIN_ARGS)
+#   make train   installs everything into .venv and trains ACPO through the ROS 2 graph
+#                (acpo-stack: all nodes in one process; see TRAIN_ARGS)
 #   make test    installs the test dependencies too and runs the test suite
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -9,6 +10,8 @@ PIP := $(BIN)/python -m pip
 TRAIN_ARGS ?= --task SafetyHalfCheetahVelocity-v1 --algo acpo --steps 1000000 --num-envs 8 \
               --seed 0 --run-dir runs/acpo-halfcheetah-s0
 PYTEST_ARGS ?=
+# DDS stays on this host (LOCALHOST discovery) and on a per-run domain.
+ROS_DOMAIN_ID ?= $(shell shuf -i 1-100 -n 1)
 
 .PHONY: install system-deps test-deps train test lint format clean
 
@@ -43,7 +46,8 @@ $(VENV)/.test-installed: $(VENV)/.installed requirements-test.txt
 	touch $@
 
 train: install
-	$(BIN)/acpo-train $(TRAIN_ARGS)
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) \
+		$(BIN)/acpo-stack $(TRAIN_ARGS)
 
 test: test-deps
 	$(BIN)/ruff check .

@@ -9,6 +9,9 @@
   <depend>acpo_msgs_py</depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
   <depend>safe_sim_bridge</depend>
   <!-- torch, mujoco, gymnasium and safetensors come from requirements.txt (pip), as the
        Jazzy guide on Python packages recommends; rosdep has no pinned keys for them. -->

@@ -7,8 +7,8 @@ A lifecycle node around :class:`~safe_sim_bridge.lockstep.LockstepSim`:
   exchange; **deactivate** pauses it (incoming actions are refused and counted); **cleanup**
   frees the env. ``autostart`` (default true) runs configure + activate at start-up, so a bare
   ``ros2 run`` works.
-* subscribes ``executor/action`` and ``learner/policy`` (latched; only its header is read, to
-  follow the policy version); publishes ``sim/observation``, ``sim/transitions``,
+* subscribes ``executor/action`` and ``learner/policy`` (latched; verified like the executor
+  does, then only its version is used); publishes ``sim/observation``, ``sim/transitions``,
   ``sim/reward``, ``sim/cost`` and ``sim/episodes`` (topic names relative to the node's
   namespace, QoS from :mod:`acpo_msgs_py.qos`).
 
@@ -18,6 +18,8 @@ Every decision is the core's; callbacks decode, make one call and publish what i
 from __future__ import annotations
 
 import sys
+import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +39,9 @@ class SimNodeOptions:
 
     autostart: bool = option(True, "configure and activate at start-up")
     inspection: bool = option(True, "publish per-step sim/reward and sim/cost")
+    resend_period: float = option(
+        1.0, "re-send an unanswered observation after this many seconds (0: never)", low=0.0
+    )
 
 
 class SimNode(LifecycleNode):
@@ -48,9 +53,16 @@ class SimNode(LifecycleNode):
         self.sim: LockstepSim | None = None
         self.active = False
         self.pending_version: int | None = None
-        self.counters = {"actions_malformed": 0, "policy_malformed": 0, "actions_paused": 0}
+        self.counters = {
+            "actions_malformed": 0,
+            "policy_malformed": 0,
+            "actions_paused": 0,
+            "observations_resent": 0,
+        }
+        self._last_publish = 0.0
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
         if self.options.autostart:
             self.trigger_configure()
             self.trigger_activate()
@@ -82,9 +94,12 @@ class SimNode(LifecycleNode):
                 codec.message_class(TOPICS["policy"].msg_type),
                 TOPICS["policy"].name,
                 self._on_policy,
-                qos_for("policy"),
+                qos_for("policy", reader=True),
             ),
         ]
+        if self.options.resend_period > 0:
+            # An executor that joins late (or a lost message) must not stall the lock-step.
+            self._timers = [self.create_timer(self.options.resend_period, self._on_resend)]
         env = self.sim.env
         self.get_logger().info(
             f"configured {config.task} x{config.num_envs} (obs {env.obs_dim}, act {env.act_dim},"
@@ -94,11 +109,12 @@ class SimNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         result = super().on_activate(state)
-        self.active = True
-        if self.pending_version is not None:
-            self._start(self.pending_version)
-        elif self.sim is not None and (obs := self.sim.current_observation()) is not None:
-            self._publish_observation(obs)  # resume after a pause: re-send the waiting obs
+        with self._lock:
+            self.active = True
+            if self.pending_version is not None:
+                self._start(self.pending_version)
+            elif self.sim is not None and (obs := self.sim.current_observation()) is not None:
+                self._publish_observation(obs)  # resume after a pause: re-send the waiting obs
         return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -119,15 +135,21 @@ class SimNode(LifecycleNode):
             self.destroy_subscription(sub)
         for pub in self._pubs.values():
             self.destroy_lifecycle_publisher(pub)
-        self._subs, self._pubs = [], {}
+        for timer in getattr(self, "_timers", []):
+            self.destroy_timer(timer)
+        self._subs, self._pubs, self._timers = [], {}, []
         if self.sim is not None:
             self.sim.close()
             self.sim = None
 
     # ------------------------------------------------------------------ callbacks
     def _on_policy(self, msg: Any) -> None:
-        try:
-            version, _ = codec.decode_policy_header(msg)
+        with self._lock:
+            self._handle_policy(msg)
+
+    def _handle_policy(self, msg: Any) -> None:
+        try:  # fully verified (sha256, safetensors), so garbage cannot restart an epoch
+            version = codec.decode_policy(msg).version
         except MessageError as err:
             self._reject("policy_malformed", err)
             return
@@ -143,6 +165,10 @@ class SimNode(LifecycleNode):
             self._publish_observation(obs)
 
     def _on_action(self, msg: Any) -> None:
+        with self._lock:
+            self._handle_action(msg)
+
+    def _handle_action(self, msg: Any) -> None:
         if self.sim is None:
             return
         env = self.sim.env
@@ -160,11 +186,22 @@ class SimNode(LifecycleNode):
             return
         self._publish_step(self.sim.apply(action, logp))
 
+    def _on_resend(self) -> None:
+        with self._lock:
+            if not self.active or self.sim is None:
+                return
+            waited = time.monotonic() - self._last_publish
+            obs = self.sim.current_observation()
+            if obs is not None and waited >= self.options.resend_period:
+                self.counters["observations_resent"] += 1
+                self._publish_observation(obs)
+
     # ------------------------------------------------------------------ publishing
     def _publish_observation(self, obs: Any) -> None:
         sim_id = self.sim.config.sim_id
         msg = codec.encode_observation(obs.obs, obs.seq, obs.policy, sim_id, obs.step)
         self._pubs["observation"].publish(msg)
+        self._last_publish = time.monotonic()
 
     def _publish_step(self, out: StepOutput) -> None:
         sim = self.sim

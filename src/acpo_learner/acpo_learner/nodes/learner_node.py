@@ -12,8 +12,8 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
 * ``sim/transitions`` chunks are checked (decoding, sim id, policy version, step index) and
   appended to the epoch; anything malformed, stale (older version), from the future,
   duplicated or out of order is counted in ``ros/*`` metrics and never trained on;
-* when the epoch is complete, the update runs in its own callback group (message callbacks
-  keep flowing on a multi-threaded executor), then the metrics go out as a
+* when the epoch is complete, the update runs on the node's own update thread (message,
+  parameter and lifecycle callbacks keep flowing on any executor), then the metrics go out as a
   ``diagnostic_msgs/DiagnosticArray`` on ``learner/metrics``, a checkpoint is written, and the
   next policy version is published. ``done`` completes when ``total_steps`` are trained.
 """
@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import rclpy
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
 
@@ -86,8 +85,9 @@ class LearnerNode(LifecycleNode):
         self._next_step = 0
         self._ready = False
         self._epoch_start = time.perf_counter()
-        self._update_group = MutuallyExclusiveCallbackGroup()
-        self._update_trigger = None
+        self._update_wanted = threading.Event()
+        self._stopping = False
+        self._worker: threading.Thread | None = None
         self._pubs: dict[str, Any] = {}
         self._sub = None
         if self.options.autostart:
@@ -116,9 +116,8 @@ class LearnerNode(LifecycleNode):
             self._on_transitions,
             qos_for("transitions"),
         )
-        self._update_trigger = self.create_guard_condition(
-            self._on_update, callback_group=self._update_group
-        )
+        self._worker = threading.Thread(target=self._update_loop, name="acpo-update", daemon=True)
+        self._worker.start()
         algo = self.session.algo
         self.get_logger().info(
             f"configured {run.algorithm} on {run.task} (epoch {algo.epoch}/"
@@ -132,7 +131,7 @@ class LearnerNode(LifecycleNode):
         if self.session.done:
             self.done.set_result(True)
         elif self._ready:
-            self._update_trigger.trigger()
+            self._update_wanted.set()
         else:
             self._publish_policy()
         return result
@@ -152,8 +151,14 @@ class LearnerNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def close(self) -> None:
-        """Final checkpoint (if the last completed epoch is not on disk) and close files."""
+        """Let a running update finish, then a final checkpoint (if the last completed epoch
+        is not on disk yet) and close the files. Safe to call more than once."""
         self.active = False
+        self._stopping = True
+        self._update_wanted.set()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join()
+            self._worker = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -188,7 +193,7 @@ class LearnerNode(LifecycleNode):
                 if algo.epoch_ready:
                     self._ready = True
                     if self.active:
-                        self._update_trigger.trigger()
+                        self._update_wanted.set()
 
     def _record(self, chunk: codec.TransitionChunk) -> None:
         algo = self.session.algo
@@ -214,6 +219,22 @@ class LearnerNode(LifecycleNode):
             self.get_logger().warning(f"{counter}: {err}", throttle_duration_sec=5.0)
 
     # ------------------------------------------------------------------ the update
+    def _update_loop(self) -> None:
+        """The update thread: trains whenever an epoch is complete, so the executor keeps
+        serving message, parameter and lifecycle callbacks meanwhile (whatever executor)."""
+        while True:
+            self._update_wanted.wait()
+            self._update_wanted.clear()
+            if self._stopping:
+                return
+            try:
+                self._on_update()
+            except Exception as err:  # a failed update must not die silently
+                self.get_logger().fatal(f"update failed: {err!r}")
+                if not self.done.done():
+                    self.done.set_exception(err)
+                return
+
     def _on_update(self) -> None:
         if not (self._ready and self.active) or self.session is None:
             return
@@ -254,11 +275,11 @@ class LearnerNode(LifecycleNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=args if args is not None else sys.argv)
     node = LearnerNode()
-    executor = MultiThreadedExecutor()
+    executor = SingleThreadedExecutor()  # the update has its own thread
     executor.add_node(node)
     try:
         executor.spin_until_future_complete(node.done)

@@ -7,6 +7,8 @@
   offline runner does, so the graph reproduces the offline run;
 * subscribes ``sim/observation`` and publishes ``executor/action``: actions ``(N, act_dim)``
   plus log-probs, echoing the observation's ``seq``, tagged with the policy version used;
+* an observation it has already answered (the sim re-sends unanswered ones) gets the same
+  action message again, without drawing a new sample;
 * never acts before it has a policy. While training (``deterministic: false``) it acts only on
   observations of its own policy version (newer ones wait for their policy, older ones are
   dropped and counted) and at most ``steps_per_epoch / N`` vector steps per version;
@@ -18,6 +20,7 @@
 from __future__ import annotations
 
 import sys
+import threading
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -66,7 +69,10 @@ class PolicyExecutor(Node):
             "obs_stale": 0,
             "obs_over_budget": 0,
             "actions_published": 0,
+            "actions_resent": 0,
         }
+        self._last_action: tuple[tuple[int, int, int], Any] | None = None
+        self._lock = threading.Lock()  # policy and observation callbacks never overlap
         self.action_pub = self.create_publisher(
             codec.message_class(TOPICS["action"].msg_type),
             TOPICS["action"].name,
@@ -85,7 +91,7 @@ class PolicyExecutor(Node):
                 codec.message_class(TOPICS["policy"].msg_type),
                 TOPICS["policy"].name,
                 self._on_policy,
-                qos_for("policy"),
+                qos_for("policy", reader=True),
             )
 
     def _serve_file(self, path: str) -> None:
@@ -98,10 +104,14 @@ class PolicyExecutor(Node):
             type(msg), TOPICS["policy"].name, qos_for("policy")
         )
         self.policy_pub.publish(msg)
-        self._on_policy(msg)
+        self._handle_policy(msg)
 
     # ------------------------------------------------------------------ callbacks
     def _on_policy(self, msg: Any) -> None:
+        with self._lock:
+            self._handle_policy(msg)
+
+    def _handle_policy(self, msg: Any) -> None:
         try:
             decoded = codec.decode_policy(msg)
             policy, seed = Policy.from_message_parts(decoded.tensors, decoded.metadata)
@@ -126,7 +136,8 @@ class PolicyExecutor(Node):
             self.counters["obs_malformed"] += 1
             self.get_logger().warning(f"observation rejected: {err}", throttle_duration_sec=5.0)
             return
-        self._act(header, obs)
+        with self._lock:
+            self._act(header, obs)
 
     def _act(self, header: codec.Header, obs: np.ndarray) -> None:
         if self.policy is None or (
@@ -136,6 +147,13 @@ class PolicyExecutor(Node):
             return
         if obs.shape[1] != self.policy.obs_dim:
             self.counters["obs_malformed"] += 1
+            return
+        key = (header.sim, header.seq, int(self.version))
+        if self._last_action is not None and self._last_action[0] == key:
+            # The sim re-sent an observation it got no answer for: answer the same again
+            # (no new sample, so the run stays the one the offline runner would make).
+            self.counters["actions_resent"] += 1
+            self.action_pub.publish(self._last_action[1])
             return
         if not self.config.deterministic:
             if header.policy < self.version:

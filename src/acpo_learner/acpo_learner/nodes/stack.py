@@ -1,10 +1,18 @@
 """``acpo-stack`` (also ``ros2 run acpo_learner stack``): the whole graph in one process.
 
-The sim node, the policy executor and the learner node, composed on one
-``MultiThreadedExecutor`` and talking over the same topics as the three-process graph. The
-flags are those of ``acpo-train`` (every run and algorithm field), plus ``--namespace``; ROS
-arguments after ``--ros-args`` are honoured too. This is what ``make train`` runs. Ctrl-C stops
-every node and leaves a final checkpoint of the last completed epoch.
+The sim node, the policy executor and the learner node in one process, on one executor,
+talking over the same topics as the three-process graph. The flags are those of
+``acpo-train`` (every run and algorithm field), plus ``--namespace``; ROS
+arguments after ``--ros-args`` are honoured too. This is what ``make train`` runs. Ctrl-C lets
+a running update finish, then stops every node with a final checkpoint.
+
+Executor: a ``SingleThreadedExecutor``. The learner trains on its own update thread, so
+message, parameter and lifecycle callbacks are served during an update (what a
+``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
+``MultiThreadedExecutor`` was measured and rejected here (2 cores): it cost about twice as
+much per lock-step exchange, and in 4 of 4 small HalfCheetah runs it stopped making progress
+(it re-submits ready entities of busy callback groups faster than its two workers drain them).
+``run_stack(executor_class=...)`` still takes another executor class for experiments.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from acpo_learner import config as config_lib
@@ -63,7 +71,7 @@ def run_stack(
     namespace: str = DEFAULT_NAMESPACE,
     context: Context | None = None,
     timeout_sec: float | None = None,
-    executor_class: type = MultiThreadedExecutor,
+    executor_class: type = SingleThreadedExecutor,
 ) -> list[dict[str, Any]]:
     """Train through the composed graph; return the learner's per-epoch records.
 

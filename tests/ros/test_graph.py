@@ -1,0 +1,299 @@
+"""The composed ROS 2 graph against the offline runner, the topic contract, and rogue input.
+
+Real rclpy (Fast DDS from the Jazzy wheels), one ``Context`` per test, discovery limited to
+localhost (``tests/conftest.py``). The equivalence test is the proof of architecture.md §3's
+promise: same seed and configuration ⇒ the same training run, so the graph loses, duplicates,
+reorders and mixes nothing.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
+
+from acpo_learner.algos import ACPOConfig
+from acpo_learner.core import checkpoint
+from acpo_learner.nodes.learner_node import LearnerNode
+from acpo_learner.nodes.policy_executor import PolicyExecutor
+from acpo_learner.nodes.stack import node_parameters, run_stack
+from acpo_learner.runner import RunConfig, latest_checkpoint, read_metrics, strip_timing, train
+from acpo_msgs_py import TOPICS, codec, resolve
+from acpo_msgs_py.qos import qos_for
+
+TASK = "SafetyHalfCheetahVelocity-v1"
+
+
+def small_config(**overrides) -> ACPOConfig:
+    values = {"steps_per_epoch": 800, "total_steps": 1600, "update_iters": 3, "batch_size": 100}
+    return ACPOConfig(**{**values, **overrides})
+
+
+def run_config(run_dir, **overrides) -> RunConfig:
+    values = {"task": TASK, "num_envs": 4, "seed": 3, "progress": False, "tensorboard": False}
+    return RunConfig(run_dir=str(run_dir), **{**values, **overrides})
+
+
+@pytest.fixture
+def context():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
+def without_ros_counters(record: dict) -> dict:
+    return {k: v for k, v in strip_timing(record).items() if not k.startswith("ros/")}
+
+
+def final_tensors(run_dir) -> dict:
+    state, _ = checkpoint.load(latest_checkpoint(run_dir))
+    return {k: v for k, v in _flatten(state["core"]).items() if hasattr(v, "numpy")}
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def assert_same_run(offline: list[dict], graph: list[dict], dir_a, dir_b) -> None:
+    assert [r["epoch"] for r in graph] == [r["epoch"] for r in offline]
+    for a, b in zip(offline, graph, strict=True):
+        a, b = strip_timing(a), without_ros_counters(b)
+        assert a.keys() == b.keys()
+        for key in a:
+            assert b[key] == pytest.approx(a[key], rel=1e-5, abs=1e-5, nan_ok=True), key
+    ta, tb = final_tensors(dir_a), final_tensors(dir_b)
+    assert ta.keys() == tb.keys() and ta
+    for key in ta:
+        np.testing.assert_allclose(tb[key].numpy(), ta[key].numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_composed_graph_reproduces_the_offline_runner(tmp_path, context):
+    cfg = small_config()
+    offline = train(run_config(tmp_path / "offline"), cfg)
+    graph = run_stack(run_config(tmp_path / "graph"), cfg, "/eq", context, timeout_sec=120)
+    assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
+    last = graph[-1]
+    assert last["ros/chunks_accepted"] == 2  # 200 vector steps per epoch, chunks of 250
+    rejected = [k for k in last if k.startswith("ros/chunks_") and k != "ros/chunks_accepted"]
+    assert rejected and all(last[k] == 0 for k in rejected)
+    # The run directory is the offline runner's: same metrics file, resumable checkpoints.
+    assert [r["epoch"] for r in read_metrics(tmp_path / "graph")] == [1, 2]
+    assert offline[-1]["policy/behaviour_logp_gap"] < 1e-5
+
+
+class Rogue:
+    """Publishes garbage on every input topic of the graph, from its own node."""
+
+    def __init__(self, node, namespace: str) -> None:
+        self.node = node
+        self.pubs = {
+            key: node.create_publisher(
+                codec.message_class(TOPICS[key].msg_type), resolve(key, namespace), qos_for(key)
+            )
+            for key in ("observation", "action", "transitions", "policy")
+        }
+        self.rng = np.random.default_rng(0)
+        self.sent = 0
+        self.kinds = itertools.cycle(range(6))
+        node.create_timer(0.005, self.publish)
+
+    def _array(self, kind: int) -> Float32MultiArray:
+        msg = Float32MultiArray()
+        if kind == 0:  # no layout at all
+            msg.data = self.rng.standard_normal(17).astype(np.float32)
+        elif kind == 1:  # a near-valid header of the wrong schema version
+            label = "acpo/2 kind=observation seq=0 policy=0 sim=0 step=0"
+            msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=3)]
+            msg.data = [1.0, 2.0, 3.0]
+        elif kind == 2:  # valid-looking observation full of NaN
+            msg = codec.encode_observation(np.full((4, 17), np.nan), 0, 0)
+        elif kind == 3:  # an action with a sequence number the sim never issued
+            msg = codec.encode_action(np.zeros((4, 6)), np.zeros(4), 10**9, 0)
+        elif kind == 4:  # a transition chunk claiming a future policy version
+            z = np.zeros((1, 4))
+            msg = codec.encode_transitions(
+                np.zeros((1, 4, 17)),
+                np.zeros((1, 4, 17)),
+                np.zeros((1, 4, 6)),
+                z,
+                z,
+                np.zeros((1, 4, 1)),
+                z,
+                z,
+                seq=0,
+                policy=10**6,
+            )
+        else:  # random labels
+            msg.layout.dim = [MultiArrayDimension(label="\x00garbage", size=7, stride=1)]
+        return msg
+
+    def publish(self) -> None:
+        kind = next(self.kinds)
+        for key, pub in self.pubs.items():
+            if key == "policy":
+                msg = UInt8MultiArray()
+                msg.data = self.rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+                if kind % 2:
+                    digest = "0" * 64
+                    label = f"acpo/1 kind=policy version=99 format=safetensors sha256={digest}"
+                    msg.layout.dim = [MultiArrayDimension(label=label, size=64, stride=64)]
+                pub.publish(msg)
+            else:
+                pub.publish(self._array(kind))
+        self.sent += 1
+
+
+def test_rogue_publisher_changes_nothing(tmp_path, context):
+    cfg = small_config()
+    offline = train(run_config(tmp_path / "offline"), cfg)
+    rogue_node = rclpy.create_node("rogue", context=context)
+    rogue = Rogue(rogue_node, "/rogue_ns")
+    # The rogue's timer runs on its own executor thread beside the stack.
+    import threading
+
+    rogue_exec = SingleThreadedExecutor(context=context)
+    rogue_exec.add_node(rogue_node)
+    thread = threading.Thread(target=rogue_exec.spin, daemon=True)
+    thread.start()
+    try:
+        graph = run_stack(
+            run_config(tmp_path / "graph"), cfg, "/rogue_ns", context, timeout_sec=180
+        )
+    finally:
+        rogue_exec.shutdown()
+        thread.join(timeout=5)
+        rogue_node.destroy_node()
+    assert rogue.sent > 10
+    assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
+    counted = sum(
+        v for k, v in graph[-1].items() if k.startswith("ros/chunks_") and "acc" not in k
+    )
+    assert counted > 0  # the learner saw, counted and dropped the rogue chunks
+
+
+def _spin_until(executor, predicate, timeout: float = 20.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+        if predicate():
+            return True
+    return False
+
+
+def test_topics_types_and_qos_match_the_contract_and_late_joiners_get_the_policy(
+    tmp_path, context
+):
+    ns = "/contract"
+    run = run_config(tmp_path / "run")
+    overrides = node_parameters(run, small_config())
+    learner = LearnerNode(parameter_overrides=overrides["learner"], namespace=ns, context=context)
+    from safe_sim_bridge.sim_node import SimNode
+
+    sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
+    probe = rclpy.create_node("probe", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    for node in (learner, sim, probe):
+        executor.add_node(node)
+    try:
+        # The sim received the latched policy and issued its first observation.
+        assert _spin_until(executor, lambda: sim.sim is not None and sim.sim.version == 0)
+        expected_pub = {
+            "observation": "sim",
+            "transitions": "sim",
+            "episodes": "sim",
+            "reward": "sim",
+            "cost": "sim",
+            "policy": "learner",
+            "metrics": "learner",
+        }
+
+        def endpoints_ready() -> bool:
+            return all(
+                probe.get_publishers_info_by_topic(resolve(key, ns)) for key in expected_pub
+            )
+
+        assert _spin_until(executor, endpoints_ready)
+        for key, topic in TOPICS.items():
+            infos = probe.get_publishers_info_by_topic(resolve(key, ns))
+            infos += probe.get_subscriptions_info_by_topic(resolve(key, ns))
+            if key == "action":  # no executor yet: only the sim's subscription
+                assert [i.node_name for i in infos] == ["sim_node"]
+            for info in infos:
+                assert info.topic_type == topic.msg_type, key
+                assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE, key
+                want = qos_for(key).durability
+                assert info.qos_profile.durability == want, key
+        policy_qos = qos_for("policy")
+        assert policy_qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and policy_qos.depth == 1
+
+        # A late-joining executor gets the latched policy and acts on the waiting observation.
+        late = PolicyExecutor(
+            namespace=ns, context=context, parameter_overrides=overrides["executor"]
+        )
+        executor.add_node(late)
+        assert _spin_until(executor, lambda: late.version == 0)
+        assert _spin_until(executor, lambda: sim.sim.counters["actions_applied"] > 3)
+        assert late.counters["policies_rejected"] == 0
+        executor.remove_node(late)
+        late.destroy_node()
+    finally:
+        learner.close()
+        for node in (learner, sim, probe):
+            node.destroy_node()
+
+
+def test_services_answer_while_the_learner_updates(tmp_path, context):
+    # The update runs on the learner's own thread: its lifecycle service answers meanwhile.
+    from lifecycle_msgs.srv import GetState
+
+    run = run_config(tmp_path / "svc", num_envs=2)
+    cfg = small_config(steps_per_epoch=200, total_steps=200, update_iters=40, target_kl=1e9)
+    overrides = node_parameters(run, cfg)
+    from safe_sim_bridge.sim_node import SimNode
+
+    learner = LearnerNode(
+        parameter_overrides=overrides["learner"], namespace="/svc", context=context
+    )
+    nodes = [
+        learner,
+        PolicyExecutor(
+            parameter_overrides=overrides["executor"], namespace="/svc", context=context
+        ),
+        SimNode(parameter_overrides=overrides["sim"], namespace="/svc", context=context),
+    ]
+    probe = rclpy.create_node("probe", context=context)
+    client = probe.create_client(GetState, "/svc/acpo_learner/get_state")
+    answers = []
+
+    def poll() -> None:
+        if learner.session is not None and learner.session.updating and not answers:
+            future = client.call_async(GetState.Request())
+            future.add_done_callback(lambda f: answers.append(learner.session.updating))
+
+    probe.create_timer(0.002, poll)
+    executor = SingleThreadedExecutor(context=context)
+    for node in [*nodes, probe]:
+        executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(learner.done, timeout_sec=120)
+        assert learner.done.done()
+        assert answers and answers[0], "no lifecycle answer arrived during the update"
+    finally:
+        learner.close()
+        for node in [*nodes, probe]:
+            node.destroy_node()

@@ -1,0 +1,180 @@
+"""``train.launch.py`` and the Jazzy CI workflow, checked without ``launch`` (not installable
+here, docs/ros2.md): the launch file compiles, defines ``generate_launch_description``, starts
+executables that ``setup.py`` really installs under the node names the parameter file is keyed
+by, declares the documented arguments, and overrides only parameters its nodes have; the
+workflow parses and runs the Jazzy build, tests and ``ros2 launch`` smoke check.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import py_compile
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+SRC = REPO / "src"
+LAUNCH = SRC / "acpo_learner" / "launch" / "train.launch.py"
+PARAMS = SRC / "acpo_learner" / "config" / "train.yaml"
+WORKFLOW = REPO / ".github" / "workflows" / "jazzy.yml"
+#: launch file node role -> (package, executable, node name, train.yaml key)
+ROLES = {
+    "learner": ("acpo_learner", "learner_node", "acpo_learner", "/**/acpo_learner"),
+    "sim": ("safe_sim_bridge", "sim_node", "sim_node", "/**/sim_node"),
+    "executor": ("acpo_learner", "policy_executor", "policy_executor", "/**/policy_executor"),
+}
+PACKAGES = ("acpo_msgs_py", "safe_sim_bridge", "acpo_learner")
+ARGUMENTS = ("namespace", "num_sims", "params_file", "task", "num_envs", "seed", "run_dir")
+
+
+def tree() -> ast.Module:
+    return ast.parse(LAUNCH.read_text(), filename=str(LAUNCH))
+
+
+def calls(module: ast.AST, name: str) -> list[ast.Call]:
+    """Calls of ``name(...)`` (a plain name or an attribute ending in it)."""
+    found = []
+    for node in ast.walk(module):
+        if isinstance(node, ast.Call):
+            func = node.func
+            called = func.id if isinstance(func, ast.Name) else getattr(func, "attr", None)
+            if called == name:
+                found.append(node)
+    return found
+
+
+def keyword(call: ast.Call, name: str) -> object:
+    for kw in call.keywords:
+        if kw.arg == name:
+            return ast.literal_eval(kw.value) if isinstance(kw.value, ast.Constant) else kw.value
+    return None
+
+
+def console_scripts(package: str) -> set[str]:
+    """Script names of ``entry_points['console_scripts']`` in ``src/<package>/setup.py``."""
+    module = ast.parse((SRC / package / "setup.py").read_text())
+    (setup,) = calls(module, "setup")
+    entry_points = ast.literal_eval(keyword(setup, "entry_points"))
+    return {line.split("=")[0].strip() for line in entry_points["console_scripts"]}
+
+
+def test_launch_file_compiles(tmp_path: Path) -> None:
+    py_compile.compile(str(LAUNCH), cfile=str(tmp_path / "train.pyc"), doraise=True)
+
+
+def test_defines_generate_launch_description() -> None:
+    functions = {n.name: n for n in tree().body if isinstance(n, ast.FunctionDef)}
+    assert "generate_launch_description" in functions
+    assert not functions["generate_launch_description"].args.args
+    assert calls(tree(), "OpaqueFunction"), "num_sims must be read in an OpaqueFunction"
+
+
+def test_nodes_are_installed_executables_under_the_parameter_file_names() -> None:
+    """Every ``Node(package=..., executable=...)`` is a console script of that package's
+    setup.py, and its ``name`` is a node name the parameter file has a section for."""
+    nodes = calls(tree(), "Node")
+    started = {
+        (keyword(n, "package"), keyword(n, "executable"), keyword(n, "name")) for n in nodes
+    }
+    assert started == {role[:3] for role in ROLES.values()}
+    for package, executable, _name in started:
+        assert executable in console_scripts(package), f"{package} has no {executable}"
+    keys = set(yaml.safe_load(PARAMS.read_text()))
+    assert {role[3] for role in ROLES.values()} <= keys
+    for node in nodes:
+        assert keyword(node, "parameters") is not None
+
+
+def test_declares_the_documented_arguments() -> None:
+    declared = {}
+    for call in calls(tree(), "DeclareLaunchArgument"):
+        name = ast.literal_eval(call.args[0])
+        declared[name] = keyword(call, "default_value")
+    assert set(ARGUMENTS) <= set(declared)
+    assert declared["namespace"] == "/acpo"
+    assert declared["num_sims"] == "1"
+    for name in ("task", "num_envs", "seed", "run_dir"):
+        assert declared[name] == "", f"{name}: empty default keeps the params_file value"
+    source = LAUNCH.read_text()
+    assert 'FindPackageShare("acpo_learner"), "config", "train.yaml"' in source
+
+
+def test_overrides_name_parameters_of_the_nodes_that_get_them() -> None:
+    """The launch file's OVERRIDES table: each argument goes to nodes whose train.yaml section
+    has that parameter, and a shared value goes to every node that has it (so they agree)."""
+    (assign,) = [
+        n
+        for n in tree().body
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", None) == "OVERRIDES"
+    ]
+    overrides = ast.literal_eval(assign.value)
+    sections = {
+        role: set(yaml.safe_load(PARAMS.read_text())[spec[3]]["ros__parameters"])
+        for role, spec in ROLES.items()
+    }
+    for name, roles in overrides.items():
+        assert set(roles) == {role for role, keys in sections.items() if name in keys}, name
+
+
+def test_documents_single_sim_training_honestly() -> None:
+    doc = ast.get_docstring(tree())
+    assert "chunks_wrong_sim" in doc and "sim_id 0" in doc
+    assert "<namespace>/sim_<i>" in doc
+
+
+# --------------------------------------------------------------------------------------------
+# the Jazzy workflow
+
+
+@pytest.fixture(scope="module")
+def workflow() -> dict:
+    return yaml.safe_load(WORKFLOW.read_text())
+
+
+def steps(workflow: dict) -> list[dict]:
+    return [step for job in workflow["jobs"].values() for step in job["steps"]]
+
+
+def uses(workflow: dict, action: str) -> dict:
+    (step,) = [s for s in steps(workflow) if s.get("uses", "").startswith(action + "@")]
+    return step
+
+
+def test_workflow_parses_and_targets_jazzy(workflow: dict) -> None:
+    triggers = workflow.get("on", workflow.get(True))  # YAML 1.1 reads a bare `on` as True
+    assert triggers and "pull_request" in triggers
+    setup = uses(workflow, "ros-tooling/setup-ros")
+    assert setup["uses"].endswith("@v0.7")
+    assert setup["with"]["required-ros-distributions"] == "jazzy"
+    ci = uses(workflow, "ros-tooling/action-ros-ci")
+    assert ci["uses"].endswith("@v0.4")
+    assert ci["with"]["target-ros2-distro"] == "jazzy"
+    assert ci["with"]["package-name"].split() == list(PACKAGES)
+    assert ci["with"]["vcs-repo-file-url"] == ""
+    assert "pytest-args" in json.loads(ci["with"]["colcon-defaults"])["test"]
+    assert workflow["env"]["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert str(workflow["env"]["ROS_DOMAIN_ID"]).isdigit()
+
+
+def test_workflow_installs_requirements_and_smoke_tests_the_launch(workflow: dict) -> None:
+    scripts = "\n".join(step.get("run", "") for step in steps(workflow))
+    assert "-r requirements.txt" in scripts
+    assert "--extra-index-url https://download.pytorch.org/whl/cpu" in scripts
+    assert "requirements-ros.txt" not in scripts  # Jazzy's own rclpy, not the PyPI wheels
+    (launch,) = re.findall(r"ros2 launch acpo_learner train\.launch\.py([^&]*)&", scripts)
+    declared = {ast.literal_eval(c.args[0]) for c in calls(tree(), "DeclareLaunchArgument")}
+    given = set(re.findall(r"(\w+):=", launch))
+    assert given and given <= declared, given - declared
+    for command in (
+        "ros2 topic list",
+        "ros2 topic hz /acpo/sim/observation",
+        "ros2 topic echo --once /acpo/learner/metrics",
+        "ros2 lifecycle get /acpo/acpo_learner",
+        "kill -INT",
+        "checkpoints/latest.json",
+    ):
+        assert command in scripts, command
