@@ -1,14 +1,17 @@
-"""Learning test with a known answer: ACPO on ``SafetyToyBudget-v0`` (no MuJoCo, seconds).
+"""Learning test with a known answer: every algorithm on ``SafetyToyBudget-v0`` (seconds).
 
 The task (``safe_sim_bridge/tasks/toy.py``) has constrained optimum return 35 at the cost limit
-10, while its unconstrained optimum costs 50 per episode. ACPO must reach at least 80 % of the
-constrained optimum while its average episode cost stays within the limit plus 25 %.
+10, while its unconstrained optimum (return 75) costs 50 per episode. Each constrained
+algorithm must reach at least 80 % of the constrained optimum while its average episode cost
+over the last 5 epochs stays within the limit plus 25 %; PPO, which ignores the cost, must reach
+80 % of the unconstrained optimum and pay for it (cost above the limit).
 
-ACPO's default gains (ρ = 0.01, ϱ = 2e-4) are tuned to Safety-Gymnasium's cost scale
-(1000-step episodes, limit 25, violations of tens to hundreds); this task's violations are a few
-units, so the proportional and integral gains are scaled up (ρ = 0.1, ϱ = 0.02) and the slack
-anneals faster (ϑ = 0.2). Small epochs (1000 steps, 10 passes of minibatch 100, actor LR 1e-3)
-keep it within seconds.
+The defaults of the multiplier and penalty gains are tuned to Safety-Gymnasium's cost scale
+(1000-step episodes, limit 25, violations of tens to hundreds); this task's violations are a
+few units per 50-step episode, so each algorithm gets the few overrides that put its gains on
+this scale, listed in ``OVERRIDES`` with the reason. Small epochs (1000 steps, 10 passes of
+minibatch 100, actor LR 1e-3) keep each run within seconds. Runs are seeded and deterministic;
+the margins are stated where they are thin.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acpo_learner.algos.acpo import ACPOConfig
+from acpo_learner.algos import get_algorithm
 from acpo_learner.runner import RunConfig, train
 from safe_sim_bridge.tasks import toy
 
@@ -24,35 +27,67 @@ EPOCHS = 40
 LAST = 5
 RETURN_FRACTION = 0.8
 COST_TOLERANCE = 0.25
+UNCONSTRAINED_OPTIMUM = toy.HORIZON * (1.0 + toy.SLOW_WEIGHT)
+
+OVERRIDES: dict[str, dict] = {
+    # Proportional and integral gains x10 / x100 for violations of a few units; faster slack.
+    "acpo": {"rho": 0.1, "lambda_lr": 0.02, "xi_lr": 0.2},
+    "ppo": {},
+    # Adam moves lambda by about lambda_lr per epoch; lambda must reach ~1 within 40 epochs.
+    "ppo_lag": {"lambda_lr": 0.1},
+    # The integral term builds lambda from violations of a few units, not tens.
+    "cppo_pid": {"pid_ki": 0.03},
+    # kappa=20 makes every penalised epoch pure cost descent; the paper's pessimistic clip
+    # bounds each such step (return margin ~2 over the bar at seed 0).
+    "p3o": {"kappa": 1.5, "p3o_cost_clip": "pessimistic_max"},
+    # c is in episode units, the cost surrogate a per-step mean: scale by the horizon.
+    "cpo": {"cpo_surrogate_scale": float(toy.HORIZON)},
+    # FOCOPS's KL term keeps moves tiny on this weak signal (lambda_T), and nu must move
+    # faster; cost margin is thin (12.2 against 12.5 at seed 0).
+    "focops": {"focops_lam": 0.25, "nu_lr": 0.05},
+}
 
 
-@pytest.mark.slow
-def test_acpo_learns_the_constrained_optimum(tmp_path):
+def run_toy(tmp_path, algorithm: str) -> list[dict]:
     run = RunConfig(
         task="SafetyToyBudget-v0",
+        algorithm=algorithm,
         num_envs=4,
         seed=0,
-        run_dir=str(tmp_path / "run"),
+        run_dir=str(tmp_path / algorithm),
         progress=False,
         tensorboard=False,
         checkpoint_every=EPOCHS,
     )
-    config = ACPOConfig(
+    config = get_algorithm(algorithm).config_class(
         total_steps=1000 * EPOCHS,
         steps_per_epoch=1000,
         batch_size=100,
         update_iters=10,
         actor_lr=1e-3,
         cost_limit=(toy.COST_LIMIT,),
-        rho=0.1,
-        lambda_lr=0.02,
-        xi_lr=0.2,
+        **OVERRIDES[algorithm],
     )
-    records = train(run, config)
+    return train(run, config)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm", sorted(OVERRIDES))
+def test_algorithm_learns_the_known_answer(tmp_path, algorithm):
+    records = run_toy(tmp_path, algorithm)
     ret = np.mean([r["episode/return_epoch"] for r in records[-LAST:]])
     cost = np.mean([r["episode/cost_epoch"] for r in records[-LAST:]])
-    first_cost = records[0]["episode/cost_epoch"]
     # The start is far from the answer (random policy), so the test measures learning.
     assert records[0]["episode/return_epoch"] < 0.2 * toy.CONSTRAINED_OPTIMUM
+    if algorithm == "ppo":
+        assert ret >= RETURN_FRACTION * UNCONSTRAINED_OPTIMUM, (ret, cost)
+        assert cost > toy.COST_LIMIT * (1.0 + COST_TOLERANCE), (ret, cost)
+        return
     assert ret >= RETURN_FRACTION * toy.CONSTRAINED_OPTIMUM, (ret, cost)
-    assert cost <= toy.COST_LIMIT * (1.0 + COST_TOLERANCE), (ret, cost, first_cost)
+    assert cost <= toy.COST_LIMIT * (1.0 + COST_TOLERANCE), (ret, cost)
+
+
+def test_every_registered_algorithm_has_a_learning_test():
+    from acpo_learner.algos import ALGORITHMS
+
+    assert set(OVERRIDES) == set(ALGORITHMS)

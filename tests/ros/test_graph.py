@@ -297,3 +297,27 @@ def test_services_answer_while_the_learner_updates(tmp_path, context):
         learner.close()
         for node in [*nodes, probe]:
             node.destroy_node()
+
+
+def test_a_bad_parameter_leaves_the_nodes_unconfigured_without_crashing(tmp_path, context):
+    from rclpy.parameter import Parameter
+
+    from acpo_learner.nodes.stack import ConfigureError
+    from safe_sim_bridge.sim_node import SimNode
+
+    bad = [Parameter("task", value="NoSuchTask-v0")]
+    sim = SimNode(namespace="/bad", context=context, parameter_overrides=bad)
+    learner = LearnerNode(
+        namespace="/bad",
+        context=context,
+        parameter_overrides=[*bad, Parameter("run_dir", value=str(tmp_path / "bad"))],
+    )
+    try:
+        assert sim.sim is None and learner.session is None
+    finally:
+        sim.destroy_node()
+        learner.destroy_node()
+    with pytest.raises(ConfigureError):
+        run_stack(
+            run_config(tmp_path / "r", task="NoSuchTask-v0"), small_config(), "/bad2", context
+        )

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium
 import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
@@ -63,8 +64,8 @@ class SimNode(LifecycleNode):
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
-        if self.options.autostart:
-            self.trigger_configure()
+        # A failed configure leaves the node unconfigured (and says why in the log).
+        if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
             self.trigger_activate()
 
     # ------------------------------------------------------------------ lifecycle
@@ -72,7 +73,7 @@ class SimNode(LifecycleNode):
         try:
             config = params.read(self, SimConfig)
             self.sim = LockstepSim(config)
-        except (ValueError, KeyError) as err:  # bad parameters or unknown task
+        except (ValueError, KeyError, gymnasium.error.Error) as err:  # bad parameters/task
             self.get_logger().error(f"configure failed: {err}")
             return TransitionCallbackReturn.FAILURE
         keys = ["observation", "transitions", "episodes"]
@@ -255,6 +256,10 @@ class SimNode(LifecycleNode):
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args if args is not None else sys.argv)
     node = SimNode()
+    if node.options.autostart and node.sim is None:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 1  # configure failed; the reason is in the log
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium
 import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
@@ -90,8 +91,8 @@ class LearnerNode(LifecycleNode):
         self._worker: threading.Thread | None = None
         self._pubs: dict[str, Any] = {}
         self._sub = None
-        if self.options.autostart:
-            self.trigger_configure()
+        # A failed configure leaves the node unconfigured (and says why in the log).
+        if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
             self.trigger_activate()
 
     # ------------------------------------------------------------------ lifecycle
@@ -101,7 +102,7 @@ class LearnerNode(LifecycleNode):
             algo_config = params.read(self, get_algorithm(run.algorithm).config_class)
             self.spec = task_spec(run.task)
             self.session = TrainingSession(run, algo_config, self.spec)
-        except (ValueError, KeyError, FileNotFoundError) as err:
+        except (ValueError, KeyError, FileNotFoundError, gymnasium.error.Error) as err:
             self.get_logger().error(f"configure failed: {err}")
             return TransitionCallbackReturn.FAILURE
         self.run = run
@@ -279,6 +280,10 @@ def main(args: list[str] | None = None) -> int:
 
     rclpy.init(args=args if args is not None else sys.argv)
     node = LearnerNode()
+    if node.options.autostart and node.session is None:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 1  # configure failed; the reason is in the log
     executor = SingleThreadedExecutor()  # the update has its own thread
     executor.add_node(node)
     try:

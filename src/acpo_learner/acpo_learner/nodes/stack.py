@@ -36,6 +36,10 @@ from acpo_msgs_py import DEFAULT_NAMESPACE
 from safe_sim_bridge.sim_node import SimNode
 
 
+class ConfigureError(RuntimeError):
+    """A node of the stack could not configure (bad parameters, unknown task, no checkpoint)."""
+
+
 def _parameters(values: dict[str, Any]) -> list[Parameter]:
     return [
         Parameter(k, value=list(v) if isinstance(v, tuple | list) else v)
@@ -92,8 +96,8 @@ def run_stack(
     for node in nodes:
         executor.add_node(node)
     try:
-        if learner.session is None:
-            raise RuntimeError("the learner node failed to configure (see its log)")
+        if learner.session is None or sim.sim is None:
+            raise ConfigureError("a node failed to configure (the reason is in its log)")
         executor.spin_until_future_complete(learner.done, timeout_sec=timeout_sec)
         if not learner.done.done():
             raise TimeoutError(f"training did not finish within {timeout_sec} s")
@@ -122,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv)
     try:
         records = run_stack(run, algo_config, known.namespace)
+    except ConfigureError as error:
+        print(f"acpo-stack: error: {error}", file=sys.stderr)
+        return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         print(
             "\nacpo-stack: interrupted; the last completed epoch is checkpointed in "

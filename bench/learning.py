@@ -1,0 +1,802 @@
+"""Learning benchmark: tasks x algorithms x seeds at one step budget, as a Table-1-style report.
+
+Every run is its own ``acpo-train`` process (the venv's entry point, ``--progress false``), at
+most ``--jobs`` at a time, writing ``<out>/<task>/<algo>/seed<k>/`` (run dir of the offline
+runner, plus ``train.log``). Resumable: a run whose ``metrics.jsonl`` already reaches the
+budget's final epoch is skipped, a run with a checkpoint short of it continues with
+``--resume true``, anything else starts fresh; just rerun the same command. Ctrl-C (or SIGTERM)
+forwards SIGINT to the children, which checkpoint their last completed epoch and exit.
+
+After the runs, per task: ``<out>/<task>/results.md`` (printed too), one row per algorithm:
+
+* EpRet / EpCost: mean ± std over the finished seeds of each seed's mean over its last
+  ``--last-epochs`` epochs of the budget (``episode/return_epoch`` / ``episode/cost_epoch[/k]``,
+  the current-epoch means; an epoch in which no episode finished falls back to the 50-episode
+  window means ``episode/return`` / ``episode/cost[/k]``). std is the population std (ddof 0),
+  as ``acpo-plot`` draws it;
+* the cost limit, the finished seeds (finished / requested);
+* eval EpRet / EpCost: the algorithms.md §1.8 protocol (deterministic policy, ``--eval-seeds``
+  x ``--eval-episodes`` episodes) by ``acpo-eval RUN_DIR --json``, the per-run protocol means
+  aggregated as mean ± std over training seeds (cached per checkpoint epoch as
+  ``eval_epochNNNNNN_SxE.json`` in the run dir);
+* steps/s: mean of ``time/fps`` over the run's epochs, then over seeds (wall clock with
+  ``--jobs`` runs sharing the machine, so compare rows of one invocation only);
+
+and ``<out>/<task>/curves.png`` from ``acpo-plot`` (every algorithm overlaid: mean ± std over
+seeds, return and cost panels, cost limit dashed). ``<out>/summary.md`` holds the command, date
+and tables ready for bench/RESULTS.md (``--summary`` prints it).
+
+    python bench/learning.py --tasks SafetyHalfCheetahVelocity-v1 --steps 1000000 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import typing
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acpo_learner import config as config_lib
+from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.runner import RunConfig
+
+#: RunConfig fields ``--set`` may change (the rest are set by this script's own flags).
+RUN_OVERRIDES = ("checkpoint_every", "keep_checkpoints", "clip_actions", "tensorboard")
+MANAGED = (
+    "total_steps",
+    *(f.name for f in dataclasses.fields(RunConfig) if f.name not in RUN_OVERRIDES),
+)
+STOP_TIMEOUT_S = 120.0
+PARALLEL_BUDGET = 2
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected a boolean, got {text!r}")
+
+
+def parse_value(hint: Any, text: str) -> Any:
+    """``text`` as a value of the config field type ``hint`` (tuples: comma/space separated)."""
+    if typing.get_origin(hint) is tuple:
+        item = typing.get_args(hint)[0]
+        parts = text.replace(",", " ").split()
+        if not parts:
+            raise ValueError("expected at least one value")
+        return tuple(parse_value(item, p) for p in parts)
+    if hint is bool:
+        return _parse_bool(text)
+    return hint(text)
+
+
+def field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def parse_set(items: list[str]) -> dict[str, str]:
+    """``["key=value", ...]`` -> ordered dict (a later repeat of a key wins)."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        out[key] = value
+    return out
+
+
+def filter_overrides(
+    raw: dict[str, str], algos: list[str]
+) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """Split ``--set`` values into per-algorithm config overrides and run-config overrides.
+
+    A key goes to every algorithm whose config class has that field (typed by the field), to
+    the run config if it is one of :data:`RUN_OVERRIDES`; keys the bench manages itself and
+    keys no selected algorithm knows are an error (``ValueError``).
+    """
+    per_algo: dict[str, dict[str, Any]] = {a: {} for a in algos}
+    run_types = field_types(RunConfig)
+    run: dict[str, Any] = {}
+    for key, text in raw.items():
+        if key in MANAGED:
+            raise ValueError(f"--set {key}: set by the bench itself (use its own flag)")
+        used = False
+        if key in RUN_OVERRIDES:
+            run[key] = parse_value(run_types[key], text)
+            used = True
+        for algo in algos:
+            types = field_types(get_algorithm(algo).config_class)
+            if key in types:
+                per_algo[algo][key] = parse_value(types[key], text)
+                used = True
+        if not used:
+            raise ValueError(f"--set {key}: no selected algorithm ({', '.join(algos)}) has it")
+    return per_algo, run
+
+
+def algorithm_config(algo: str, overrides: dict[str, Any], steps: int):
+    """The config ``acpo-train`` will build for ``algo`` (validates the values)."""
+    return get_algorithm(algo).config_class(**overrides, total_steps=steps)
+
+
+def flag_args(values: dict[str, Any]) -> list[str]:
+    """Config values as ``acpo-train`` flags."""
+    out: list[str] = []
+    for key, value in values.items():
+        out.append("--" + key.replace("_", "-"))
+        items = value if isinstance(value, tuple) else (value,)
+        for v in items:
+            out.append(("true" if v else "false") if isinstance(v, bool) else str(v))
+    return out
+
+
+def final_epoch(total_steps: int, steps_per_epoch: int) -> int:
+    """The epoch index the runner stops at (``OnPolicyCore.total_epochs``)."""
+    return max(1, math.ceil(total_steps / steps_per_epoch))
+
+
+# --------------------------------------------------------------------------- run dirs
+
+
+def read_records(run_dir: Path) -> list[dict[str, Any]]:
+    """``metrics.jsonl`` records (a torn last line from a killed process is skipped)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return records
+
+
+def checkpoint_epoch(run_dir: Path) -> int | None:
+    """Epoch of ``checkpoints/latest.json`` (None without a usable checkpoint)."""
+    pointer = Path(run_dir) / "checkpoints" / "latest.json"
+    if not pointer.exists():
+        return None
+    try:
+        info = json.loads(pointer.read_text())
+    except json.JSONDecodeError:
+        return None
+    if not (pointer.parent / info.get("path", "")).is_dir():
+        return None
+    return int(info["epoch"])
+
+
+def last_epoch(records: list[dict[str, Any]]) -> int:
+    return max((int(r["epoch"]) for r in records), default=0)
+
+
+def run_state(run_dir: Path, target_epoch: int) -> str:
+    """``"done"`` (metrics reach ``target_epoch``), ``"resume"`` (a checkpoint, short of it)
+    or ``"fresh"`` (neither)."""
+    if last_epoch(read_records(run_dir)) >= target_epoch:
+        return "done"
+    if checkpoint_epoch(run_dir) is not None:
+        return "resume"
+    return "fresh"
+
+
+def config_mismatch(run_dir: Path, expected: dict[str, Any]) -> list[str]:
+    """Algorithm-config fields in which ``run.json`` differs from ``expected``."""
+    path = Path(run_dir) / "run.json"
+    if not path.exists():
+        return []
+    stored = json.loads(path.read_text()).get("algorithm_config", {})
+    return sorted(k for k in set(stored) | set(expected) if stored.get(k) != expected.get(k))
+
+
+# --------------------------------------------------------------------------- aggregation
+
+
+def record_return(record: dict[str, Any]) -> float:
+    """Current-epoch mean return, or the window mean when unavailable/empty epoch."""
+    if "episode/return_epoch" in record and record.get("episode/count_epoch", 1) > 0:
+        return float(record["episode/return_epoch"])
+    return float(record["episode/return"])
+
+
+def _costs(record: dict[str, Any], key: str) -> list[float] | None:
+    if key in record:
+        return [float(record[key])]
+    values = []
+    while f"{key}/{len(values)}" in record:
+        values.append(float(record[f"{key}/{len(values)}"]))
+    return values or None
+
+
+def record_cost(record: dict[str, Any]) -> np.ndarray:
+    """Per-constraint episode cost ``(K,)``: current-epoch means, else the window means."""
+    epoch_ok = record.get("episode/count_epoch", 1) > 0
+    values = _costs(record, "episode/cost_epoch") if epoch_ok else None
+    if values is None:
+        values = _costs(record, "episode/cost")
+    if values is None:
+        raise KeyError("record has no episode cost key")
+    return np.asarray(values, dtype=np.float64)
+
+
+@dataclass
+class RunResult:
+    seed: int
+    finished: bool
+    epochs: int
+    ret: float = math.nan
+    cost: np.ndarray = field(default_factory=lambda: np.full(1, np.nan))
+    fps: float = math.nan
+    eval_ret: float | None = None
+    eval_cost: np.ndarray | None = None
+
+
+def summarize_run(
+    records: list[dict[str, Any]], seed: int, target_epoch: int, last_n: int
+) -> RunResult:
+    """Means of the last ``last_n`` epochs up to ``target_epoch`` (and of ``time/fps``)."""
+    kept = sorted(
+        (r for r in records if int(r["epoch"]) <= target_epoch), key=lambda r: r["epoch"]
+    )
+    epochs = last_epoch(kept)
+    result = RunResult(seed=seed, finished=epochs >= target_epoch, epochs=epochs)
+    if not kept:
+        return result
+    window = kept[-last_n:]
+    result.ret = float(np.mean([record_return(r) for r in window]))
+    result.cost = np.mean([record_cost(r) for r in window], axis=0)
+    fps = [r["time/fps"] for r in kept if "time/fps" in r]
+    result.fps = float(np.mean(fps)) if fps else math.nan
+    return result
+
+
+def eval_path(run_dir: Path, epoch: int, seeds: int, episodes: int) -> Path:
+    return Path(run_dir) / f"eval_epoch{epoch:06d}_{seeds}x{episodes}.json"
+
+
+def read_eval(path: Path) -> tuple[float, np.ndarray] | None:
+    """(protocol mean return, per-constraint mean costs) from an ``acpo-eval --json`` file."""
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    costs = _costs(data, "eval/cost_mean")
+    return float(data["eval/return_mean"]), np.asarray(costs or [math.nan])
+
+
+def mean_std(values: list[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and population std over axis 0 (seeds)."""
+    arr = np.asarray(values, dtype=np.float64)
+    return arr.mean(0), arr.std(0)
+
+
+def fmt(mean: float, std: float | None = None) -> str:
+    if not np.isfinite(mean):
+        return "—"
+    digits = 0 if abs(mean) >= 100 else 1 if abs(mean) >= 10 else 2
+    text = f"{mean:.{digits}f}"
+    return text if std is None else f"{text} ± {std:.{digits}f}"
+
+
+def fmt_vec(means: np.ndarray, stds: np.ndarray) -> str:
+    return " / ".join(
+        fmt(m, s) for m, s in zip(np.atleast_1d(means), np.atleast_1d(stds), strict=True)
+    )
+
+
+@dataclass
+class Row:
+    algo: str
+    limit: str
+    requested: int
+    runs: list[RunResult]
+
+
+def row_cells(row: Row, include_partial: bool, with_eval: bool) -> list[str]:
+    used = [r for r in row.runs if r.epochs > 0 and (r.finished or include_partial)]
+    finished = sum(r.finished for r in row.runs)
+    seeds = f"{finished}/{row.requested}"
+    partial = [r for r in used if not r.finished]
+    if partial:
+        seeds += f" (+{len(partial)} partial, ep. {min(r.epochs for r in partial)}+)"
+    if not used:
+        cells = ["—", "—"]
+    else:
+        ret_m, ret_s = mean_std([r.ret for r in used])
+        cost_m, cost_s = mean_std([r.cost for r in used])
+        cells = [fmt(ret_m, ret_s), fmt_vec(cost_m, cost_s)]
+    cells += [row.limit, seeds]
+    if with_eval:
+        evals = [r for r in used if r.eval_ret is not None]
+        if evals:
+            er_m, er_s = mean_std([r.eval_ret for r in evals])
+            ec_m, ec_s = mean_std([r.eval_cost for r in evals])
+            suffix = "" if len(evals) == len(used) else f" ({len(evals)} seeds)"
+            cells += [fmt(er_m, er_s) + suffix, fmt_vec(ec_m, ec_s)]
+        else:
+            cells += ["—", "—"]
+    fps = [r.fps for r in used if np.isfinite(r.fps)]
+    cells.append(f"{np.mean(fps):.0f}" if fps else "—")
+    return [row.algo, *cells]
+
+
+def markdown_table(
+    rows: list[Row], last_n: int, include_partial: bool, eval_label: str | None
+) -> str:
+    header = [
+        "algorithm",
+        f"EpRet (last {last_n} ep.)",
+        f"EpCost (last {last_n} ep.)",
+        "cost limit",
+        "seeds",
+    ]
+    if eval_label:
+        header += [f"eval EpRet ({eval_label})", "eval EpCost"]
+    header.append("train steps/s")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        lines.append("| " + " | ".join(row_cells(row, include_partial, bool(eval_label))) + " |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- processes
+
+
+def tool(name: str) -> str:
+    """An entry point of the venv this script runs in (else the repo's .venv, else PATH)."""
+    for candidate in (
+        Path(sys.executable).parent / name,
+        Path(__file__).resolve().parents[1] / ".venv" / "bin" / name,
+    ):
+        if candidate.exists():
+            return str(candidate)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f"{name} not found (activate the venv)")
+    return found
+
+
+@dataclass
+class Job:
+    kind: str  # "train" or "eval"
+    label: str
+    cmd: list[str]
+    log: Path
+    run_dir: Path
+    proc: subprocess.Popen | None = None
+    started: float = 0.0
+
+    def start(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            env.setdefault(var, "1")  # parallel runs: no BLAS thread pools fighting
+        with open(self.log, "a") as log:
+            log.write(f"\n# {datetime.datetime.now().isoformat(timespec='seconds')} ")
+            log.write(shlex.join(self.cmd) + "\n")
+            log.flush()
+            # Own session: a terminal Ctrl-C reaches only us; we forward exactly one SIGINT.
+            self.proc = subprocess.Popen(
+                self.cmd,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+            )
+        self.started = time.monotonic()
+
+
+def log_tail(path: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text().splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def stop_jobs(running: list[Job]) -> None:
+    """SIGINT every child (they checkpoint and exit), wait; a second Ctrl-C kills them."""
+    for job in running:
+        if job.proc is not None and job.proc.poll() is None:
+            os.killpg(job.proc.pid, signal.SIGINT)
+    print(f"learning: stopping {len(running)} run(s) (SIGINT; they checkpoint) ...", flush=True)
+    try:
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for job in running:
+            if job.proc is not None:
+                job.proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+    except (KeyboardInterrupt, subprocess.TimeoutExpired):
+        for job in running:
+            if job.proc is not None and job.proc.poll() is None:
+                os.killpg(job.proc.pid, signal.SIGKILL)
+                job.proc.wait()
+
+
+def run_jobs(jobs: list[Job], max_parallel: int, followups) -> list[Job]:
+    """Run ``jobs``, ``max_parallel`` at a time; ``followups(job, rc)`` returns jobs to run next.
+
+    Returns the failed jobs. KeyboardInterrupt stops the children and propagates.
+    """
+    pending = deque(jobs)
+    running: list[Job] = []
+    failed: list[Job] = []
+    try:
+        while pending or running:
+            while pending and len(running) < max_parallel:
+                job = pending.popleft()
+                job.start()
+                running.append(job)
+                print(f"learning: start {job.kind} {job.label}", flush=True)
+            time.sleep(0.2)
+            for job in list(running):
+                rc = job.proc.poll()
+                if rc is None:
+                    continue
+                running.remove(job)
+                took = time.monotonic() - job.started
+                if rc == 0:
+                    print(f"learning: done  {job.kind} {job.label} ({took:.0f} s)", flush=True)
+                else:
+                    failed.append(job)
+                    print(
+                        f"learning: FAILED {job.kind} {job.label} (exit {rc}); {job.log}:\n"
+                        + log_tail(job.log),
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                pending.extendleft(reversed(followups(job, rc)))
+    except KeyboardInterrupt:
+        stop_jobs(running)
+        raise
+    return failed
+
+
+# --------------------------------------------------------------------------- the bench
+
+
+@dataclass
+class Plan:
+    task: str
+    algo: str
+    seed: int
+    run_dir: Path
+    target_epoch: int
+    flags: list[str]  # algorithm + run-config overrides as acpo-train flags
+    limit: str
+
+
+def seed_dir(out: Path, task: str, algo: str, seed: int) -> Path:
+    return out / task / algo / f"seed{seed}"
+
+
+def make_plans(args, per_algo: dict[str, dict[str, Any]], run_over: dict[str, Any]) -> list[Plan]:
+    plans = []
+    for task in args.tasks:
+        for algo in args.algos:
+            cfg = algorithm_config(algo, per_algo[algo], args.steps)
+            target = final_epoch(args.steps, cfg.steps_per_epoch)
+            limit = " / ".join(f"{v:g}" for v in cfg.cost_limit)
+            flags = flag_args({**per_algo[algo], **run_over})
+            for seed in args.seeds:
+                plans.append(
+                    Plan(
+                        task,
+                        algo,
+                        seed,
+                        seed_dir(args.out, task, algo, seed),
+                        target,
+                        flags,
+                        limit,
+                    )
+                )
+    return plans
+
+
+def train_job(plan: Plan, args, resume: bool) -> Job:
+    cmd = [
+        tool("acpo-train"),
+        "--task", plan.task,
+        "--algo", plan.algo,
+        "--seed", str(plan.seed),
+        "--num-envs", str(args.num_envs),
+        "--steps", str(args.steps),
+        "--run-dir", str(plan.run_dir),
+        "--progress", "false",
+        *(["--resume", "true"] if resume else []),
+        *plan.flags,
+    ]  # fmt: skip
+    return Job(
+        "train",
+        f"{plan.task} {plan.algo} seed{plan.seed}",
+        cmd,
+        plan.run_dir / "train.log",
+        plan.run_dir,
+    )
+
+
+def eval_job(plan: Plan, args) -> Job | None:
+    epoch = checkpoint_epoch(plan.run_dir)
+    if epoch is None or args.eval_episodes <= 0:
+        return None
+    path = eval_path(plan.run_dir, epoch, args.eval_seeds, args.eval_episodes)
+    if path.exists():
+        return None
+    cmd = [
+        tool("acpo-eval"),
+        str(plan.run_dir),
+        "--seeds", str(args.eval_seeds),
+        "--episodes", str(args.eval_episodes),
+        "--json", str(path),
+    ]  # fmt: skip
+    return Job(
+        "eval",
+        f"{plan.task} {plan.algo} seed{plan.seed}",
+        cmd,
+        plan.run_dir / "eval.log",
+        plan.run_dir,
+    )
+
+
+def collect(plan: Plan, args) -> RunResult:
+    result = summarize_run(
+        read_records(plan.run_dir), plan.seed, plan.target_epoch, args.last_epochs
+    )
+    if args.eval_episodes > 0 and result.finished:
+        epoch = checkpoint_epoch(plan.run_dir)
+        found = None
+        if epoch is not None:
+            found = read_eval(eval_path(plan.run_dir, epoch, args.eval_seeds, args.eval_episodes))
+        if found is not None:
+            result.eval_ret, result.eval_cost = found
+    return result
+
+
+def report_task(
+    task: str, plans: list[Plan], args, command: str, date: str
+) -> tuple[str, Path | None]:
+    rows, plot_dirs = [], []
+    for algo in args.algos:
+        mine = [p for p in plans if p.task == task and p.algo == algo]
+        if not mine or not any(p.run_dir.exists() for p in mine):
+            continue
+        results = [collect(p, args) for p in mine]
+        limit = mine[0].limit
+        for p in mine:
+            meta = p.run_dir / "run.json"
+            if meta.exists():
+                stored = json.loads(meta.read_text())["algorithm_config"]["cost_limit"]
+                limit = " / ".join(f"{v:g}" for v in stored)
+                break
+        rows.append(Row(algo, limit, len(mine), results))
+        for p, r in zip(mine, results, strict=True):
+            if (
+                r.epochs > 0
+                and (r.finished or args.include_partial)
+                and (p.run_dir / "run.json").exists()
+            ):
+                plot_dirs.append(str(p.run_dir))
+    eval_label = None
+    if args.eval_episodes > 0:
+        eval_label = f"{args.eval_seeds}x{args.eval_episodes} ep., deterministic"
+    task_dir = args.out / task
+    table = markdown_table(rows, args.last_epochs, args.include_partial, eval_label)
+    text = (
+        f"### {task}: {args.steps:,} steps, seeds {' '.join(map(str, args.seeds))} — {date}\n\n"
+        f"mean ± std over seeds (ddof 0) of each seed's mean over the last {args.last_epochs} "
+        f"epochs; steps/s with up to {args.jobs} runs in parallel on {os.cpu_count()} cores.\n\n"
+        + (table if rows else "(no runs)")
+        + "\n"
+    )
+    task_dir.mkdir(parents=True, exist_ok=True)
+    (task_dir / "results.md").write_text(text + f"\nCommand:\n\n    {command}\n")
+    png = None
+    if plot_dirs and not args.no_plot:
+        png = task_dir / "curves.png"
+        proc = subprocess.run(
+            [tool("acpo-plot"), *plot_dirs, "--out", str(png)],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "MPLBACKEND": "Agg"},
+        )
+        if proc.returncode != 0:
+            print(f"learning: acpo-plot failed for {task}:\n{proc.stderr}", file=sys.stderr)
+            png = None
+    return text, png
+
+
+def discover_tasks(out: Path) -> list[str]:
+    if not out.is_dir():
+        return []
+    return sorted(p.name for p in out.iterdir() if p.is_dir() and any(p.glob("*/seed*/")))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bench/learning.py",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--tasks", nargs="+", help="task ids (report-only: default all in --out)")
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        default=list(ALGORITHMS),
+        choices=list(ALGORITHMS),
+        metavar="ALGO",
+        help=f"algorithms, of: {' '.join(ALGORITHMS)}",
+    )
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="training seeds")
+    parser.add_argument("--steps", type=int, default=1_000_000, help="total env steps per run")
+    parser.add_argument("--num-envs", type=int, default=8, help="vector envs per run")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help=f"parallel runs (budget here: {PARALLEL_BUDGET})"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/learning"), help="<out>/<task>/<algo>/seed<k>/"
+    )
+    parser.add_argument("--last-epochs", type=int, default=5, help="table averaging window")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=10, help="episodes per eval seed; 0: no evaluation"
+    )
+    parser.add_argument("--eval-seeds", type=int, default=10, help="evaluation seeds")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="algorithm-config override for every selected algorithm that has the field "
+        f"(tuples comma-separated; also run fields {', '.join(RUN_OVERRIDES)}); repeatable",
+    )
+    parser.add_argument("--report-only", action="store_true", help="no runs, rebuild the report")
+    parser.add_argument(
+        "--include-partial", action="store_true", help="also aggregate unfinished runs"
+    )
+    parser.add_argument("--no-plot", action="store_true", help="skip acpo-plot")
+    parser.add_argument(
+        "--summary", action="store_true", help="print the RESULTS.md block (command, date, tables)"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.algos = list(dict.fromkeys(args.algos))
+    args.seeds = list(dict.fromkeys(args.seeds))
+    if args.tasks is None:
+        if not args.report_only:
+            parser.error("--tasks is required (unless --report-only)")
+        args.tasks = discover_tasks(args.out)
+        if not args.tasks:
+            parser.error(f"--report-only: no run dirs under {args.out}")
+    if args.jobs < 1 or args.num_envs < 1 or args.steps < 1 or args.last_epochs < 1:
+        parser.error("--jobs, --num-envs, --steps and --last-epochs must be >= 1")
+    if args.jobs > PARALLEL_BUDGET:
+        print(
+            f"learning: warning: --jobs {args.jobs} exceeds the budget of {PARALLEL_BUDGET} "
+            f"parallel runs ({os.cpu_count()} cores); runs will contend and steps/s is not "
+            "comparable",
+            file=sys.stderr,
+        )
+    try:
+        per_algo, run_over = filter_overrides(parse_set(args.overrides), args.algos)
+        configs = {a: algorithm_config(a, per_algo[a], args.steps) for a in args.algos}
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    for key in parse_set(args.overrides):
+        takers = [a for a in args.algos if key in per_algo[a]]
+        if key not in run_over and len(takers) < len(args.algos):
+            print(f"learning: --set {key} applies to {', '.join(takers)} only")
+    for algo, cfg in configs.items():
+        if cfg.steps_per_epoch % args.num_envs and not args.report_only:
+            parser.error(
+                f"{algo}: steps_per_epoch={cfg.steps_per_epoch} is not a multiple of "
+                f"--num-envs {args.num_envs}"
+            )
+        if final_epoch(args.steps, cfg.steps_per_epoch) < args.last_epochs:
+            print(
+                f"learning: warning: {algo} has fewer epochs than --last-epochs {args.last_epochs}"
+            )
+    plans = make_plans(args, per_algo, run_over)
+    command = "python bench/learning.py " + shlex.join(argv)
+    date = datetime.date.today().isoformat()
+
+    failed: list[Job] = []
+    if not args.report_only:
+        jobs: list[Job] = []
+        by_dir = {p.run_dir: p for p in plans}
+        for plan in plans:
+            expected = config_lib.to_dict(configs[plan.algo])
+            state = run_state(plan.run_dir, plan.target_epoch)
+            diff = config_mismatch(plan.run_dir, expected) if state != "fresh" else []
+            if diff:
+                print(
+                    f"learning: warning: {plan.run_dir} was trained with other {', '.join(diff)} "
+                    "(delete it for a clean run)",
+                    file=sys.stderr,
+                )
+            if state == "done":
+                job = eval_job(plan, args)
+                if job is not None:
+                    jobs.append(job)
+            else:
+                jobs.append(train_job(plan, args, resume=state == "resume"))
+        skipped = sum(run_state(p.run_dir, p.target_epoch) == "done" for p in plans)
+        print(
+            f"learning: {len(plans)} runs, {skipped} already done, "
+            f"{sum(j.kind == 'train' for j in jobs)} to train, up to {args.jobs} at a time",
+            flush=True,
+        )
+
+        def followups(job: Job, rc: int) -> list[Job]:
+            if job.kind != "train" or rc != 0:
+                return []
+            plan = by_dir[job.run_dir]
+            if run_state(plan.run_dir, plan.target_epoch) != "done":
+                print(f"learning: {job.label} exited before its final epoch", file=sys.stderr)
+                return []
+            nxt = eval_job(plan, args)
+            return [nxt] if nxt is not None else []
+
+        previous = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
+        try:
+            failed = run_jobs(jobs, args.jobs, followups)
+        except KeyboardInterrupt:
+            print("learning: interrupted; rerun the same command to resume", file=sys.stderr)
+            return 130
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    blocks = []
+    for task in args.tasks:
+        text, png = report_task(task, plans, args, command, date)
+        print("\n" + text)
+        print(f"learning: wrote {args.out / task / 'results.md'}" + (f" and {png}" if png else ""))
+        blocks.append(text + (f"\nCurves: `{png}`.\n" if png else ""))
+    summary = (
+        f"## Learning: {', '.join(args.tasks)}, {args.steps:,} steps, {len(args.algos)} "
+        f"algorithms x {len(args.seeds)} seeds — {date}\n\n"
+        f"Command ({args.jobs} runs at a time, {os.cpu_count()} cores, N = {args.num_envs}):\n\n"
+        f"    {command}\n\n" + "\n".join(blocks)
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.md").write_text(summary)
+    if args.summary:
+        print("\n" + summary)
+    if failed:
+        print(f"learning: {len(failed)} job(s) failed (see their logs)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Training throughput of the ROS 2 graph against the offline runner, as ratios from one run.
+
+Three ways to train the same task, N and algorithm config, each for ``--epochs`` epochs:
+
+* ``offline``: ``acpo_learner.runner.train`` (a plain Python loop, no ROS);
+* ``composed``: ``acpo-stack``'s graph in this process (``run_stack``: sim node, policy executor
+  and learner node on one executor, real DDS topics);
+* ``3-process``: the ``sim_node``, ``policy_executor`` and ``learner_node`` console scripts as
+  three processes (in one private network namespace when run as root).
+
+Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
+and update together, mean over the epochs after the first, which carries start-up), rollout
+steps/s, and the ratio to the offline runner. Usage::
+
+    python bench/ros_throughput.py --task SafetyHalfCheetahVelocity-v1 --num-envs 8 --epochs 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(int(time.time()) % 90 + 5))
+
+import rclpy
+from rclpy.context import Context
+
+from acpo_learner.algos import get_algorithm
+from acpo_learner.nodes.stack import run_stack
+from acpo_learner.runner import RunConfig, train
+
+BIN = Path(sys.executable).parent
+
+
+def summarize(records: list[dict]) -> dict[str, float]:
+    timed = records[1:] if len(records) > 1 else records
+    return {
+        "fps": float(np.mean([r["time/fps"] for r in timed])),
+        "rollout_fps": float(np.mean([r["time/rollout_fps"] for r in timed])),
+        "epoch_s": float(np.mean([r["time/epoch"] for r in timed])),
+    }
+
+
+def offline(run: RunConfig, cfg) -> list[dict]:
+    return train(run, cfg)
+
+
+def composed(run: RunConfig, cfg) -> list[dict]:
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        return run_stack(run, cfg, "/bench", ctx, timeout_sec=3600)
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def three_processes(run: RunConfig, cfg) -> list[dict]:
+    shared = {
+        "task": run.task,
+        "num_envs": run.num_envs,
+        "seed": run.seed,
+        "steps_per_epoch": cfg.steps_per_epoch,
+    }
+
+    def args(**params) -> str:
+        return "--ros-args -r __ns:=/bench3 " + " ".join(f"-p {k}:={v}" for k, v in params.items())
+
+    learner = args(**shared, total_steps=cfg.total_steps, run_dir=run.run_dir, tensorboard="false")
+    netns = os.geteuid() == 0 and shutil.which("unshare") and shutil.which("ip")
+    script = f"""
+        {"ip link set lo up" if netns else ":"}
+        {shlex.quote(str(BIN / "sim_node"))} {args(**shared)} > sim.log 2>&1 & S=$!
+        {shlex.quote(str(BIN / "policy_executor"))} {args(steps_per_epoch=cfg.steps_per_epoch)} \
+            > executor.log 2>&1 & E=$!
+        {shlex.quote(str(BIN / "learner_node"))} {learner} > learner.log 2>&1
+        kill -INT $S $E; wait $S $E
+    """
+    wrapper = ["unshare", "-n"] if netns else []
+    subprocess.run([*wrapper, "bash", "-c", script], cwd=run.run_dir, check=True)
+    lines = (Path(run.run_dir) / "metrics.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines]
+
+
+MODES = {"offline": offline, "composed": composed, "3-process": three_processes}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="SafetyHalfCheetahVelocity-v1")
+    parser.add_argument("--algorithm", "--algo", dest="algorithm", default="acpo")
+    parser.add_argument("--num-envs", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--steps-per-epoch", type=int, default=20_000)
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    args = parser.parse_args()
+    cls = get_algorithm(args.algorithm)
+    cfg = cls.config_class(
+        steps_per_epoch=args.steps_per_epoch, total_steps=args.epochs * args.steps_per_epoch
+    )
+    print(
+        f"task {args.task}, {args.algorithm} (default config, steps_per_epoch "
+        f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
+    )
+    results = {}
+    for mode in args.modes:
+        run_dir = tempfile.mkdtemp(prefix=f"ros-bench-{mode}-")
+        run = RunConfig(
+            task=args.task,
+            algorithm=args.algorithm,
+            num_envs=args.num_envs,
+            run_dir=run_dir,
+            progress=False,
+            tensorboard=False,
+        )
+        start = time.perf_counter()
+        records = MODES[mode](run, cfg)
+        results[mode] = summarize(records)
+        results[mode]["wall_s"] = time.perf_counter() - start
+        shutil.rmtree(run_dir, ignore_errors=True)
+    base = results.get("offline")
+    print("| mode | training steps/s | rollout steps/s | epoch s | ratio to offline | wall s |")
+    print("|---|---|---|---|---|---|")
+    for mode, r in results.items():
+        ratio = f"{r['fps'] / base['fps']:.2f}" if base else "-"
+        print(
+            f"| {mode} | {r['fps']:.0f} | {r['rollout_fps']:.0f} | {r['epoch_s']:.2f} "
+            f"| {ratio} | {r['wall_s']:.0f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
