@@ -120,10 +120,88 @@ def test_overrides_name_parameters_of_the_nodes_that_get_them() -> None:
         assert set(roles) == {role for role, keys in sections.items() if name in keys}, name
 
 
-def test_documents_single_sim_training_honestly() -> None:
-    doc = ast.get_docstring(tree())
-    assert "chunks_wrong_sim" in doc and "sim_id 0" in doc
-    assert "<namespace>/sim_<i>" in doc
+def load_with_stub_launch(monkeypatch):
+    """Import the launch file against minimal stand-ins for ``launch``/``launch_ros`` that
+    record what it builds (the real packages are not installable here)."""
+    import importlib.util
+    import sys
+    import types
+
+    class Recorded:
+        def __init__(self, *args, **kwargs):
+            self.args, self.kwargs = args, kwargs
+
+    class LaunchConfiguration:
+        def __init__(self, name):
+            self.name = name
+
+        def perform(self, context):
+            return context[self.name]
+
+    stubs = {
+        "launch": {"LaunchContext": dict, "LaunchDescription": Recorded},
+        "launch.actions": {
+            name: Recorded for name in ("DeclareLaunchArgument", "OpaqueFunction", "Shutdown")
+        },
+        "launch.substitutions": {
+            "LaunchConfiguration": LaunchConfiguration,
+            "PathJoinSubstitution": Recorded,
+        },
+        "launch_ros.actions": {"Node": Recorded},
+        "launch_ros.substitutions": {"FindPackageShare": Recorded},
+    }
+    for name, attrs in {"launch_ros": {}, **stubs}.items():
+        module = types.ModuleType(name)
+        module.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, module)
+    spec = importlib.util.spec_from_file_location("train_launch", LAUNCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def graph(monkeypatch, **arguments) -> list:
+    module = load_with_stub_launch(monkeypatch)
+    context = {name: "" for name in module.OVERRIDES}
+    context.update(namespace="/acpo", num_sims="1", params_file=str(PARAMS))
+    context.update({k: str(v) for k, v in arguments.items()})
+    return module._graph(context)
+
+
+def test_one_sim_puts_the_three_nodes_in_the_namespace(monkeypatch) -> None:
+    nodes = [n.kwargs for n in graph(monkeypatch, task="SafetyPointGoal1-v0")]
+    assert [(n["name"], n["namespace"]) for n in nodes] == [
+        ("acpo_learner", "/acpo"),
+        ("sim_node", "/acpo"),
+        ("policy_executor", "/acpo"),
+    ]
+    learner, sim, _ = nodes
+    assert learner["parameters"][1]["task"] == sim["parameters"][1]["task"]
+    assert learner["parameters"][1]["num_sims"] == 1 and sim["parameters"][1]["sim_id"] == 0
+
+
+def test_several_sims_feed_one_learner_over_remapped_topics(monkeypatch) -> None:
+    nodes = [n.kwargs for n in graph(monkeypatch, num_sims=2, num_envs=8, steps_per_epoch=2000)]
+    learner, *pairs = nodes
+    assert learner["namespace"] == "/acpo"
+    assert learner["parameters"][1] == {"num_envs": 8, "steps_per_epoch": 2000, "num_sims": 2}
+    assert [(n["name"], n["namespace"]) for n in pairs] == [
+        ("sim_node", "/acpo/sim_0"),
+        ("policy_executor", "/acpo/sim_0"),
+        ("sim_node", "/acpo/sim_1"),
+        ("policy_executor", "/acpo/sim_1"),
+    ]
+    for i, (sim, executor) in enumerate(zip(pairs[::2], pairs[1::2], strict=True)):
+        assert sim["parameters"][1] == {"num_envs": 4, "steps_per_epoch": 1000, "sim_id": i}
+        assert executor["parameters"][1] == {"steps_per_epoch": 1000, "sim_id": i}
+        remaps = dict(sim["remappings"])
+        assert remaps == {
+            "sim/transitions": "/acpo/sim/transitions",
+            "learner/policy": "/acpo/learner/policy",
+        }
+        assert dict(executor["remappings"])["learner/policy"] == "/acpo/learner/policy"
+    with pytest.raises(ValueError, match="multiples"):
+        graph(monkeypatch, num_sims=3, num_envs=8)
 
 
 # --------------------------------------------------------------------------------------------

@@ -321,3 +321,56 @@ def test_a_bad_parameter_leaves_the_nodes_unconfigured_without_crashing(tmp_path
         run_stack(
             run_config(tmp_path / "r", task="NoSuchTask-v0"), small_config(), "/bad2", context
         )
+
+
+def test_two_sims_feed_one_learner(tmp_path, context):
+    from rclpy.parameter import Parameter
+
+    from safe_sim_bridge.sim_node import SimNode
+
+    run = run_config(tmp_path / "two", num_envs=4)
+    cfg = small_config(steps_per_epoch=400, total_steps=800)
+    overrides = node_parameters(run, cfg)
+    learner = LearnerNode(
+        namespace="/ms",
+        context=context,
+        parameter_overrides=[*overrides["learner"], Parameter("num_sims", value=2)],
+    )
+    remaps = ["--ros-args", "-r", "sim/transitions:=/ms/sim/transitions"]
+    remaps += ["-r", "learner/policy:=/ms/learner/policy"]
+    nodes = [learner]
+    for i in range(2):
+        per_sim = {"num_envs": 2, "steps_per_epoch": 200, "sim_id": i}
+        sim_params = [p for p in overrides["sim"] if p.name not in per_sim]
+        sim_params += [Parameter(k, value=v) for k, v in per_sim.items()]
+        exec_params = [Parameter("steps_per_epoch", value=200), Parameter("sim_id", value=i)]
+        ns = f"/ms/sim_{i}"
+        nodes.append(
+            SimNode(namespace=ns, context=context, parameter_overrides=sim_params, cli_args=remaps)
+        )
+        nodes.append(
+            PolicyExecutor(
+                namespace=ns, context=context, parameter_overrides=exec_params, cli_args=remaps
+            )
+        )
+    executor = SingleThreadedExecutor(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(learner.done, timeout_sec=120)
+        assert learner.done.done()
+        records = learner.records
+        assert [r["epoch"] for r in records] == [1, 2]
+        assert records[-1]["ros/chunks_accepted"] == 4  # one chunk per sim and epoch
+        assert records[-1]["ros/chunks_wrong_sim"] == 0
+        # Each executor acted with the learner's policy, on its own sampling stream.
+        assert all(r["policy/behaviour_logp_gap"] < 1e-5 for r in records)
+        # Sim 1's envs are reset as envs 2 and 3 of one 4-env vector would be.
+        from safe_sim_bridge.vector import VectorEnv
+
+        whole = VectorEnv(TASK, 4, seed=run.seed).reset_epoch(0)
+        np.testing.assert_array_equal(nodes[3].sim.env.reset_epoch(0), whole[2:])
+    finally:
+        learner.close()
+        for node in nodes:
+            node.destroy_node()

@@ -30,6 +30,7 @@
     keep_checkpoints: 3
     tensorboard: true
     autostart: true
+    num_sims: 1
     total_steps: 10000000
     steps_per_epoch: 20000
     gamma: 0.99
@@ -76,3 +77,4 @@
     deterministic: false
     steps_per_epoch: 20000
     policy_file: ''
+    sim_id: 0

@@ -13,15 +13,15 @@ Arguments (an empty value keeps what ``params_file`` says):
                    ``/**/policy_executor``)
   task, num_envs, seed, run_dir, steps_per_epoch, total_steps
 
-num_sims: the learner currently trains from sim_id 0 only. Aggregating several sims into one
-learner is not implemented yet: a learner counts chunks of any other sim id as
-``chunks_wrong_sim`` and never trains on them. So ``num_sims:=1`` (the default) puts the learner,
-sim and executor together in ``<namespace>``, while ``num_sims:=K`` > 1 starts K separate,
-complete trios, one per namespace ``<namespace>/sim_<i>``, each with its own learner, sim_id 0,
-seed ``seed + i`` and run directory ``<run_dir>/sim_<i>`` (K independent seeds of one run).
+num_sims: ``1`` (the default) puts the learner, sim and executor together in ``<namespace>``.
+``K`` > 1 starts one learner in ``<namespace>`` (``num_sims: K``) and K sim + executor pairs in
+``<namespace>/sim_<i>`` (``sim_id: i``), each stepping ``num_envs / K`` envs and
+``steps_per_epoch / K`` steps per epoch, their transitions remapped onto the learner's
+``<namespace>/sim/transitions`` and their policy subscription onto ``<namespace>/learner/policy``.
+The same layout runs across machines (same ROS_DOMAIN_ID, discovery between the hosts).
 
-The launch shuts down when every learner has exited (``total_steps`` trained); Ctrl-C stops all
-nodes, and each learner leaves a checkpoint of its last completed epoch in its run directory.
+The launch shuts down when the learner exits (``total_steps`` trained); Ctrl-C stops all nodes,
+and the learner leaves a checkpoint of its last completed epoch in its run directory.
 """
 
 from __future__ import annotations
@@ -78,53 +78,69 @@ def _graph(context: LaunchContext) -> list:
         text = _argument(context, name)
         if text:
             given[name] = int(text) if name in INTEGERS else text
-
-    remaining = [num_sims]
-
-    def learner_exited(event, context):  # the launch ends with the last learner
-        remaining[0] -= 1
-        return [Shutdown(reason="training finished")] if remaining[0] == 0 else None
-
-    if num_sims > 1:
+    per_node = {node: {} for node in ("sim", "learner", "executor")}
+    for name, value in given.items():
+        for node in OVERRIDES[name]:
+            per_node[node][name] = value
+    common = {"output": "screen"}
+    learner = Node(
+        package="acpo_learner",
+        executable="learner_node",
+        name="acpo_learner",
+        namespace=namespace,
+        parameters=_parameters(params_file, {**per_node["learner"], "num_sims": num_sims}),
+        on_exit=[Shutdown(reason="training finished")],
+        **common,
+    )
+    if num_sims == 1:
+        pairs = [(namespace, 0, per_node["sim"], per_node["executor"], [])]
+    else:
+        # One learner, several sims: sim i (namespace <ns>/sim_<i>) steps num_envs/num_sims
+        # envs and contributes steps_per_epoch/num_sims steps to each epoch, on the shared
+        # transitions topic; the learner stitches their steps into one vector.
         defaults = _learner_parameters(params_file)
-        base_seed = given.get("seed", defaults.get("seed", 0))
-        base_run_dir = given.get("run_dir", defaults.get("run_dir", "runs/default"))
-
-    actions = []
-    for i in range(num_sims):
-        values = dict(given)
-        ns = namespace
-        if num_sims > 1:
-            ns = f"{namespace.rstrip('/')}/sim_{i}"
-            values.update(seed=base_seed + i, run_dir=f"{base_run_dir}/sim_{i}")
-        per_node = {node: {} for node in ("sim", "learner", "executor")}
-        for name, value in values.items():
-            for node in OVERRIDES[name]:
-                per_node[node][name] = value
-        # Every trio has its own learner, which trains only from sim_id 0.
-        per_node["sim"]["sim_id"] = 0
-        common = {"namespace": ns, "output": "screen"}
+        total_envs = given.get("num_envs", defaults.get("num_envs", 8))
+        total_steps = given.get("steps_per_epoch", defaults.get("steps_per_epoch", 20000))
+        if total_envs % num_sims or total_steps % num_sims:
+            raise ValueError("num_envs and steps_per_epoch must be multiples of num_sims")
+        shared = {
+            "num_envs": total_envs // num_sims,
+            "steps_per_epoch": total_steps // num_sims,
+        }
+        root = namespace.rstrip("/")
+        remaps = [
+            ("sim/transitions", f"{root}/sim/transitions"),
+            ("learner/policy", f"{root}/learner/policy"),
+        ]
+        pairs = [
+            (
+                f"{root}/sim_{i}",
+                i,
+                {**per_node["sim"], **shared},
+                {**per_node["executor"], "steps_per_epoch": shared["steps_per_epoch"]},
+                remaps,
+            )
+            for i in range(num_sims)
+        ]
+    actions = [learner]
+    for ns, sim_id, sim_values, executor_values, remappings in pairs:
         actions += [
-            Node(
-                package="acpo_learner",
-                executable="learner_node",
-                name="acpo_learner",
-                parameters=_parameters(params_file, per_node["learner"]),
-                on_exit=learner_exited,
-                **common,
-            ),
             Node(
                 package="safe_sim_bridge",
                 executable="sim_node",
                 name="sim_node",
-                parameters=_parameters(params_file, per_node["sim"]),
+                namespace=ns,
+                parameters=_parameters(params_file, {**sim_values, "sim_id": sim_id}),
+                remappings=remappings,
                 **common,
             ),
             Node(
                 package="acpo_learner",
                 executable="policy_executor",
                 name="policy_executor",
-                parameters=_parameters(params_file, per_node["executor"]),
+                namespace=ns,
+                parameters=_parameters(params_file, {**executor_values, "sim_id": sim_id}),
+                remappings=remappings,
                 **common,
             ),
         ]
@@ -140,7 +156,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument(
             "num_sims",
             default_value="1",
-            description="independent trios; > 1: one per <namespace>/sim_<i>, own learner each",
+            description="sims feeding the learner; > 1: sim/executor pairs in <namespace>/sim_<i>",
         ),
         DeclareLaunchArgument(
             "params_file", default_value=default_params, description="parameter YAML"

@@ -104,8 +104,13 @@ class StepOutput(NamedTuple):
 class LockstepSim:
     def __init__(self, config: SimConfig) -> None:
         self.config = config
+        # Sim j of several (equal num_envs) seeds its envs as indices j*N .. j*N+N-1.
         self.env = VectorEnv(
-            config.task, config.num_envs, seed=config.seed, clip_actions=config.clip_actions
+            config.task,
+            config.num_envs,
+            seed=config.seed,
+            clip_actions=config.clip_actions,
+            index_offset=config.sim_id * config.num_envs,
         )
         self.steps_per_version = config.steps_per_epoch // config.num_envs  # 0: unlimited
         self.version: int | None = None

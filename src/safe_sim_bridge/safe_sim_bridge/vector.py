@@ -49,11 +49,20 @@ def epoch_seed(seed: int, epoch: int, index: int) -> int:
 
 class VectorEnv:
     def __init__(
-        self, task: str, num_envs: int, seed: int = 0, clip_actions: bool = True, **kwargs
+        self,
+        task: str,
+        num_envs: int,
+        seed: int = 0,
+        clip_actions: bool = True,
+        index_offset: int = 0,
+        **kwargs,
     ) -> None:
+        """``index_offset``: global index of the first env, for reset seeds (several sims
+        feeding one learner seed their envs as one vector of all of them would)."""
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
         self.task, self.num_envs, self.seed = task, num_envs, seed
+        self.index_offset = index_offset
         self.clip_actions = clip_actions
         self.envs = [
             gymnasium.make(task, disable_env_checker=True, **kwargs) for _ in range(num_envs)
@@ -74,7 +83,7 @@ class VectorEnv:
     def reset_epoch(self, epoch: int) -> np.ndarray:
         """Reset every env for a new epoch; return observations ``(N, obs_dim)``."""
         for i, env in enumerate(self.envs):
-            obs, _ = env.reset(seed=epoch_seed(self.seed, epoch, i))
+            obs, _ = env.reset(seed=epoch_seed(self.seed, epoch, self.index_offset + i))
             self._obs[i] = obs
         return self._obs.copy()
 

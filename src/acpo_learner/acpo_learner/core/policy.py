@@ -16,13 +16,15 @@ import torch
 from acpo_learner.core.networks import GaussianActor, gaussian_log_prob
 
 
-def sampling_seed(seed: int, epoch: int) -> int:
+def sampling_seed(seed: int, epoch: int, stream: int = 0) -> int:
     """The seed of the action-sampling generator for ``epoch`` of a run seeded ``seed``.
 
     The learner and a ROS policy executor both reseed with it when a policy version (= epoch)
-    starts, so they draw the same noise without ever exchanging generator state.
+    starts, so they draw the same noise without ever exchanging generator state. ``stream``
+    separates the executors of several sims feeding one learner (stream 0 is the offline one).
     """
-    return int(np.random.SeedSequence(seed, spawn_key=(epoch,)).generate_state(1)[0])
+    key = (epoch,) if stream == 0 else (epoch, stream)
+    return int(np.random.SeedSequence(seed, spawn_key=key).generate_state(1)[0])
 
 
 class Policy:

@@ -20,13 +20,16 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
+import numpy as np
 import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
@@ -46,6 +49,8 @@ from acpo_msgs_py.codec import MessageError
 from acpo_msgs_py.qos import qos_for
 from acpo_msgs_py.topics import TOPICS
 
+TRANSITION_FIELDS = tuple(f.name for f in dataclasses.fields(Transition))
+
 #: RunConfig fields that belong to the sim or the CLI, not to the learner.
 NOT_LEARNER = ("progress", "clip_actions")
 
@@ -55,6 +60,11 @@ class LearnerNodeOptions:
     """Node-level parameters of the learner (beside the run and algorithm configs)."""
 
     autostart: bool = option(True, "configure and activate at start-up")
+    num_sims: int = option(
+        1,
+        "sims feeding this learner (sim_id 0..num_sims-1); num_envs counts all their envs",
+        low=1,
+    )
 
 
 COUNTERS = (
@@ -83,7 +93,8 @@ class LearnerNode(LifecycleNode):
         self.counters = dict.fromkeys(COUNTERS, 0)
         self.records: list[dict[str, Any]] = []  # this process's epochs, as written
         self._lock = threading.Lock()
-        self._next_step = 0
+        self._next_step: list[int] = []  # per sim: the epoch step index expected next
+        self._staging: list[deque] = []  # per sim: steps waiting for the other sims' same step
         self._ready = False
         self._epoch_start = time.perf_counter()
         self._update_wanted = threading.Event()
@@ -107,6 +118,13 @@ class LearnerNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.run = run
         self.steps_per_version = algo_config.steps_per_epoch // run.num_envs
+        sims = self.options.num_sims
+        if run.num_envs % sims:
+            self.get_logger().error(f"num_envs={run.num_envs} is not a multiple of num_sims")
+            return TransitionCallbackReturn.FAILURE
+        self.envs_per_sim = run.num_envs // sims
+        self._next_step = [0] * sims
+        self._staging = [deque() for _ in range(sims)]
         for key in ("policy", "metrics"):
             self._pubs[key] = self.create_lifecycle_publisher(
                 codec.message_class(TOPICS[key].msg_type), TOPICS[key].name, qos_for(key)
@@ -168,7 +186,7 @@ class LearnerNode(LifecycleNode):
     def _on_transitions(self, msg: Any) -> None:
         if self.session is None:
             return
-        spec, n = self.spec, self.run.num_envs
+        spec, n = self.spec, self.envs_per_sim
         try:
             chunk = codec.decode_transitions(msg, n, spec.obs_dim, spec.act_dim, spec.num_costs)
         except MessageError as err:
@@ -177,15 +195,15 @@ class LearnerNode(LifecycleNode):
         h = chunk.header
         with self._lock:
             algo = self.session.algo
-            if h.sim != 0:
+            if h.sim >= self.options.num_sims:
                 self._count("chunks_wrong_sim")
             elif h.policy < algo.epoch or (h.policy == algo.epoch and self._ready):
                 self._count("chunks_stale")
             elif h.policy > algo.epoch:
                 self._count("chunks_future")
-            elif h.step < self._next_step:
+            elif h.step < self._next_step[h.sim]:
                 self._count("chunks_duplicate")
-            elif h.step > self._next_step:
+            elif h.step > self._next_step[h.sim]:
                 self._count("chunks_out_of_order")
             elif h.step + chunk.steps > self.steps_per_version:
                 self._count("chunks_overflow")
@@ -197,22 +215,26 @@ class LearnerNode(LifecycleNode):
                         self._update_wanted.set()
 
     def _record(self, chunk: codec.TransitionChunk) -> None:
-        algo = self.session.algo
-        for t in range(chunk.steps):
-            algo.record(
-                Transition(
-                    obs=chunk.obs[t],
-                    action=chunk.action[t],
-                    logp=chunk.logp[t],
-                    reward=chunk.reward[t],
-                    cost=chunk.cost[t],
-                    terminated=chunk.terminated[t],
-                    truncated=chunk.truncated[t],
-                    next_obs=chunk.next_obs[t],
-                )
-            )
-        self._next_step += chunk.steps
+        """Stage the chunk's steps; record every vector step that all sims have delivered
+        (sim j's envs are columns j*N .. j*N+N-1 of the learner's vector)."""
+        sim = chunk.header.sim
+        fields = TRANSITION_FIELDS
+        self._staging[sim].extend(
+            Transition(**{f: getattr(chunk, f)[t] for f in fields}) for t in range(chunk.steps)
+        )
+        self._next_step[sim] += chunk.steps
         self.counters["chunks_accepted"] += 1
+        algo = self.session.algo
+        while all(self._staging):
+            steps = [queue.popleft() for queue in self._staging]
+            if len(steps) == 1:
+                algo.record(steps[0])
+            else:
+                algo.record(
+                    Transition(
+                        **{f: np.concatenate([getattr(s, f) for s in steps]) for f in fields}
+                    )
+                )
 
     def _count(self, counter: str, err: Exception | None = None) -> None:
         self.counters[counter] += 1
@@ -247,7 +269,8 @@ class LearnerNode(LifecycleNode):
         record.update({f"ros/{k}": float(v) for k, v in self.counters.items()})
         session.end_epoch(record)
         with self._lock:
-            self._next_step, self._ready = 0, False
+            self._next_step = [0] * self.options.num_sims
+            self._ready = False
         self.records.append(record)
         stats = {k: v for k, v in record.items() if k != "epoch"}
         self._pubs["metrics"].publish(

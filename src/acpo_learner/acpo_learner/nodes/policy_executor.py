@@ -45,6 +45,9 @@ class ExecutorConfig:
         0, "env steps per policy version while training (0: no budget)", low=0
     )
     policy_file: str = option("", "serve and use the policy of this run/checkpoint directory")
+    sim_id: int = option(
+        0, "id of the sim served (its sampling stream; 0 = the offline one)", low=0
+    )
 
 
 class _Pending(NamedTuple):
@@ -67,6 +70,7 @@ class PolicyExecutor(Node):
             "policies_rejected": 0,
             "obs_malformed": 0,
             "obs_stale": 0,
+            "obs_wrong_sim": 0,
             "obs_over_budget": 0,
             "actions_published": 0,
             "actions_resent": 0,
@@ -121,7 +125,7 @@ class PolicyExecutor(Node):
             return
         if decoded.version == self.version and decoded.sha256 == self.sha256:
             return  # the same policy again
-        policy.reseed(sampling_seed(seed, decoded.version))
+        policy.reseed(sampling_seed(seed, decoded.version, self.config.sim_id))
         self.policy, self.version, self.sha256 = policy, decoded.version, decoded.sha256
         self.acted = 0
         self.counters["policies_accepted"] += 1
@@ -135,6 +139,9 @@ class PolicyExecutor(Node):
         except MessageError as err:
             self.counters["obs_malformed"] += 1
             self.get_logger().warning(f"observation rejected: {err}", throttle_duration_sec=5.0)
+            return
+        if header.sim != self.config.sim_id:
+            self.counters["obs_wrong_sim"] += 1
             return
         with self._lock:
             self._act(header, obs)
