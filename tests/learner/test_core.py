@@ -185,3 +185,34 @@ def test_single_constraint_guard_and_config_validation():
         ACPOConfig(sigma_schedule="cosine")
     with pytest.raises(ValueError, match="multiple of num_envs"):
         ACPO(ACPOConfig(steps_per_epoch=100), 2, 1, 3, 1, 0)
+
+
+def test_policy_act_matches_the_torch_actor_and_follows_weight_changes():
+    from acpo_learner.core.networks import gaussian_log_prob
+    from acpo_learner.core.optim import Adam
+    from acpo_learner.core.policy import Policy
+
+    policy = Policy(5, 3, (8, 8), obs_clip=5.0)
+    obs = np.random.default_rng(0).normal(size=(4, 5)).astype(np.float32) * 3
+
+    def torch_mean():
+        with torch.no_grad():
+            return policy.actor(policy.normalize(torch.from_numpy(obs)))
+
+    for step in range(3):
+        mean, log_std = torch_mean()
+        action, logp = policy.act(obs)
+        np.testing.assert_allclose(policy.act(obs, deterministic=True)[0], mean.numpy(), atol=1e-6)
+        with torch.no_grad():
+            ref = gaussian_log_prob(torch.from_numpy(action), mean, log_std).numpy()
+        np.testing.assert_allclose(logp, ref, atol=1e-5)
+        # An optimizer step (in place) and new normalizer statistics must both be picked up.
+        optimizer = Adam(policy.actor.parameters(), lr=0.1)
+        for p in policy.actor.parameters():
+            p.grad = torch.ones_like(p)
+        optimizer.step()
+        policy.set_normalizer(np.full(5, 0.1 * step), np.full(5, 1.0 + step))
+    policy.reseed(7)
+    first = policy.act(obs)[0]
+    policy.reseed(7)
+    np.testing.assert_array_equal(policy.act(obs)[0], first)

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from acpo_learner.core.networks import GaussianActor, gaussian_log_prob
+from acpo_learner.core.networks import LOG_2PI, GaussianActor
 
 
 def sampling_seed(seed: int, epoch: int, stream: int = 0) -> int:
@@ -43,6 +43,8 @@ class Policy:
         self.obs_mean = torch.zeros(obs_dim)
         self.obs_inv_std = torch.ones(obs_dim)
         self.generator = torch.Generator().manual_seed(seed)
+        self._numpy_key: tuple | None = None
+        self._numpy_cache: tuple = ()
 
     def reseed(self, seed: int) -> None:
         """Restart the action-sampling stream (see :func:`sampling_seed`)."""
@@ -51,27 +53,58 @@ class Policy:
     def set_normalizer(self, mean: np.ndarray, inv_std: np.ndarray) -> None:
         self.obs_mean = torch.as_tensor(mean, dtype=torch.float32).clone()
         self.obs_inv_std = torch.as_tensor(inv_std, dtype=torch.float32).clone()
+        self._numpy_key = None  # act() copies the new statistics
 
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
         """Normalize raw observations ``(..., obs_dim)`` with the frozen statistics."""
         z = (obs - self.obs_mean) * self.obs_inv_std
         return torch.clamp(z, -self.obs_clip, self.obs_clip)
 
-    @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Raw observations ``(N, obs_dim)`` -> unscaled actions ``(N, act_dim)``, logp ``(N,)``.
 
-        Deterministic mode returns the Gaussian mean (evaluation and deployment).
+        Deterministic mode returns the Gaussian mean (evaluation and deployment). Computed in
+        float32 numpy on a copy of the weights (refreshed whenever a parameter changed in
+        place, e.g. by an optimizer step, or was loaded): for one vector step of a 64-64 actor,
+        a few numpy calls cost a fraction of the ~20 torch operator dispatches. The noise still
+        comes from :attr:`generator`.
         """
-        obs_t = self.normalize(torch.as_tensor(obs, dtype=torch.float32))
-        mean, log_std = self.actor(obs_t)
+        weights, biases, log_std, obs_mean, obs_inv_std = self._numpy_weights()
+        x = (np.asarray(obs, np.float32) - obs_mean) * obs_inv_std
+        np.clip(x, -self.obs_clip, self.obs_clip, out=x)
+        last = len(weights) - 1
+        for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            x = x @ w
+            x += b
+            if i < last:
+                np.tanh(x, out=x)
+        mean = x
         if deterministic:
             action = mean
         else:
-            noise = torch.randn(mean.shape, generator=self.generator)
-            action = mean + noise * torch.exp(log_std)
-        logp = gaussian_log_prob(action, mean, log_std)
-        return action.numpy(), logp.numpy()
+            noise = torch.randn(mean.shape, generator=self.generator).numpy()
+            action = mean + noise * np.exp(log_std)
+        z = (action - mean) * np.exp(-log_std)
+        logp = -(0.5 * z * z + log_std + np.float32(0.5 * LOG_2PI)).sum(-1)
+        return action, logp
+
+    def _numpy_weights(self) -> tuple:
+        net = self.actor.mean_net
+        params = (*net.weights, *net.biases, self.actor.log_std)
+        key = tuple((id(p), p._version) for p in params)
+        if key != self._numpy_key:
+            with torch.no_grad():
+                copy = [p.detach().numpy().copy() for p in params]
+            k = len(net.weights)
+            self._numpy_cache = (
+                copy[:k],
+                copy[k : 2 * k],
+                copy[-1],
+                self.obs_mean.numpy().copy(),
+                self.obs_inv_std.numpy().copy(),
+            )
+            self._numpy_key = key
+        return self._numpy_cache
 
     def export(self) -> dict[str, torch.Tensor]:
         """Actor weights and normalizer statistics as a flat dict of tensors."""
