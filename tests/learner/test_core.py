@@ -216,3 +216,48 @@ def test_policy_act_matches_the_torch_actor_and_follows_weight_changes():
     first = policy.act(obs)[0]
     policy.reseed(7)
     np.testing.assert_array_equal(policy.act(obs)[0], first)
+
+
+def test_flat_parameters_train_exactly_like_separate_ones():
+    from acpo_learner.core.networks import GaussianActor
+    from acpo_learner.core.optim import Adam, flatten_parameters
+
+    torch.manual_seed(0)
+    separate = GaussianActor(5, 3, (8, 8))
+    flat_net = GaussianActor(5, 3, (8, 8))
+    flat_net.load_state_dict(separate.state_dict())
+    flat = flatten_parameters(list(flat_net.parameters()))
+    opt_a, opt_b = Adam(separate.parameters(), lr=0.01), Adam([flat], lr=0.01)
+    x = torch.randn(16, 5)
+    for _ in range(5):
+        for net, opt in ((separate, opt_a), (flat_net, opt_b)):
+            opt.zero_grad()
+            mean, log_std = net(x)
+            (mean.square().sum() + log_std.sum()).backward()
+            opt.step()
+    for a, b in zip(separate.parameters(), flat_net.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+        assert b.data_ptr() >= flat.data_ptr()  # still a view of the flat buffer
+    # Moments saved per parameter (before flattening) load into the flat optimizer.
+    opt_c = Adam([flatten_parameters(list(GaussianActor(5, 3, (8, 8)).parameters()))], lr=0.01)
+    opt_c.load_state_dict(opt_a.state_dict())
+    torch.testing.assert_close(opt_c.exp_avg[0], opt_b.exp_avg[0], rtol=0, atol=1e-7)
+
+
+def test_flat_per_head_clipping_matches_the_critics_own():
+    from acpo_learner.algos.base import OnPolicyConfig, OnPolicyCore
+
+    core = OnPolicyCore(OnPolicyConfig(steps_per_epoch=8), 4, 2, 2, 2, seed=0)
+    reference = [p.detach().clone() for p in core.critics.parameters()]
+    core.critic_flat.grad.copy_(torch.randn_like(core.critic_flat) * 10)
+    grads = [p.grad.clone() for p in core.critics.parameters()]
+    core._clip_critic_heads(1.0)
+    clipped = [p.grad.clone() for p in core.critics.parameters()]
+    for p, g in zip(core.critics.parameters(), grads, strict=True):
+        p.grad.copy_(g)
+    norms = core.critics.clip_grad_norm_per_head(1.0)
+    assert (norms > 1.0).all()  # the test clips every head
+    for p, c in zip(core.critics.parameters(), clipped, strict=True):
+        torch.testing.assert_close(p.grad, c, rtol=1e-5, atol=1e-6)
+    for p, r in zip(core.critics.parameters(), reference, strict=True):
+        assert torch.equal(p, r)  # clipping touches gradients only

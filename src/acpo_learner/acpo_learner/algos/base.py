@@ -31,7 +31,7 @@ from acpo_learner.core.networks import (
     gaussian_log_prob,
 )
 from acpo_learner.core.normalizer import RunningNormalizer
-from acpo_learner.core.optim import Adam, clip_grad_norm_
+from acpo_learner.core.optim import Adam, clip_grad_norm_, flatten_parameters
 from acpo_learner.core.policy import Policy, sampling_seed
 
 
@@ -181,8 +181,19 @@ class OnPolicyCore:
         self.seed = seed
         self.shuffle_generator = torch.Generator().manual_seed(int(seeds[1]))
         self.actor = self.policy.actor
-        self.actor_optimizer = Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = Adam(self.critics.parameters(), lr=config.critic_lr)
+        # One flat parameter/gradient buffer per network: Adam, the actor's gradient norm and
+        # the critics' L2 term run as single kernels (the update's largest cost otherwise).
+        self.actor_flat = flatten_parameters(list(self.actor.parameters()))
+        self.critic_flat = flatten_parameters(list(self.critics.parameters()))
+        # Head of every element of the flat critic buffer (each parameter is head-major).
+        self.critic_head_index = torch.cat(
+            [
+                torch.arange(1 + num_costs).repeat_interleave(p.numel() // (1 + num_costs))
+                for p in self.critics.parameters()
+            ]
+        )
+        self.actor_optimizer = Adam([self.actor_flat], lr=config.actor_lr)
+        self.critic_optimizer = Adam([self.critic_flat], lr=config.critic_lr)
         # Heads that are trained: the reward critic always, the cost critics unless disabled.
         self.critic_mask = torch.tensor([1.0] + [float(train_cost_critics)] * num_costs)
         self.normalizer = RunningNormalizer(obs_dim, clip=config.obs_clip)
@@ -314,10 +325,11 @@ class OnPolicyCore:
         """
         cfg = self.config
         size, bs = batch.size, cfg.batch_size
-        sums: dict[str, torch.Tensor] = {}
+        keys: list[str] = []
+        rows: list[torch.Tensor] = []  # per minibatch: the actor loss statistics, stacked
+        mse_rows: list[torch.Tensor] = []  # per minibatch: each critic head's MSE
         minibatches, passes, kl, stopped = 0, 0, 0.0, False
-        actor_params = list(self.actor.parameters())
-        zero = torch.zeros(())
+        all_heads_trained = bool(self.critic_mask.all())
         for pass_index in range(cfg.update_iters):
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             for start in range(0, size, bs):
@@ -333,20 +345,21 @@ class OnPolicyCore:
                         loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
                     total = total + loss
                     loss_stats["loss/policy"] = loss
-                    for key, value in loss_stats.items():
-                        sums[key] = sums.get(key, zero) + value.detach()
-                sums["loss/value_reward"] = sums.get("loss/value_reward", zero) + mse[0].detach()
-                if self.num_costs:
-                    cost_mse = mse[1:].detach().mean()
-                    sums["loss/value_cost"] = sums.get("loss/value_cost", zero) + cost_mse
+                    keys = keys or list(loss_stats)
+                    with torch.no_grad():
+                        rows.append(torch.stack(list(loss_stats.values())))
+                mse_rows.append(mse.detach())
                 self.actor_optimizer.zero_grad()
                 self.critic_optimizer.zero_grad()
                 total.backward()
-                self.critics.add_l2_grad_(cfg.critic_l2, self.critic_mask)
-                self.critics.clip_grad_norm_per_head(cfg.max_grad_norm)
+                if all_heads_trained:
+                    self.critic_flat.grad.add_(self.critic_flat, alpha=2.0 * cfg.critic_l2)
+                else:
+                    self.critics.add_l2_grad_(cfg.critic_l2, self.critic_mask)
+                self._clip_critic_heads(cfg.max_grad_norm)
                 self.critic_optimizer.step()
                 if train_actor:
-                    clip_grad_norm_(actor_params, cfg.max_grad_norm)
+                    clip_grad_norm_([self.actor_flat], cfg.max_grad_norm)
                     self.actor_optimizer.step()
                 minibatches += 1
             passes = pass_index + 1
@@ -357,7 +370,13 @@ class OnPolicyCore:
                     break
             if on_pass_end is not None:
                 on_pass_end(pass_index)
-        stats = {key: float(value) / minibatches for key, value in sums.items()}
+        stats: dict[str, float] = {}
+        if rows:
+            stats.update(zip(keys, (torch.stack(rows).sum(0) / minibatches).tolist(), strict=True))
+        mse_mean = torch.stack(mse_rows).mean(0)
+        stats["loss/value_reward"] = float(mse_mean[0])
+        if self.num_costs:
+            stats["loss/value_cost"] = float(mse_mean[1:].mean())
         stats.update(
             {
                 "policy/kl": kl,
@@ -367,6 +386,16 @@ class OnPolicyCore:
             }
         )
         return stats
+
+    @torch.no_grad()
+    def _clip_critic_heads(self, max_norm: float) -> None:
+        """Clip each critic head's gradient norm to ``max_norm`` separately (what
+        ``StackedCritics.clip_grad_norm_per_head`` does), in a few kernels on the flat buffer."""
+        grad = self.critic_flat.grad
+        index = self.critic_head_index
+        squares = torch.zeros(1 + self.num_costs).index_add_(0, index, grad * grad)
+        coef = torch.clamp(max_norm / (squares.sqrt() + 1e-6), max=1.0)
+        grad.mul_(coef[index])
 
     def ratio_stats(self, batch: Batch) -> dict[str, float]:
         """How far the updated policy moved: ratio min/mean/max and clip fraction over D."""
@@ -400,6 +429,7 @@ class OnPolicyCore:
             self.policy.set_normalizer(*self.normalizer.scale())
         self.buffer.clear()
         self.epoch_episodes = []
+        self.policy.invalidate()  # the update changed the actor through its flat buffer
         self.policy.reseed(sampling_seed(self.seed, self.epoch))
         stats["train/epoch"] = float(self.epoch)
         stats["train/env_steps"] = float(self.env_steps)
@@ -454,6 +484,7 @@ class OnPolicyCore:
         self.window.load_state_dict(state["window"])
         self.shuffle_generator.set_state(state["shuffle_rng"])
         self.epoch, self.env_steps = int(state["epoch"]), int(state["env_steps"])
+        self.policy.invalidate()
         self.policy.reseed(sampling_seed(self.seed, self.epoch))
         self.buffer.clear()
         self.epoch_episodes = []

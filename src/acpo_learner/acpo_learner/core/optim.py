@@ -33,8 +33,11 @@ class Adam:
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
 
     def zero_grad(self) -> None:
+        """Zero the gradients in place (they may be views of a flat buffer, see
+        :func:`flatten_parameters`); autograd then accumulates into them."""
         for p in self.params:
-            p.grad = None
+            if p.grad is not None:
+                p.grad.zero_()
 
     @torch.no_grad()
     def step(self) -> None:
@@ -63,6 +66,10 @@ class Adam:
     def load_state_dict(self, state: dict) -> None:
         for name in ("exp_avg", "exp_avg_sq"):
             tensors = state[name]
+            if len(self.params) == 1 and len(tensors) > 1:
+                # Per-parameter moments saved before the parameters were flattened.
+                tensors = [torch.cat([t.reshape(-1) for t in tensors])]
+                state = {**state, name: tensors}
             if len(tensors) != len(self.params) or any(
                 t.shape != p.shape for t, p in zip(tensors, self.params, strict=True)
             ):
@@ -80,3 +87,27 @@ def clip_grad_norm_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor
     total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
     torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
     return total
+
+
+def flatten_parameters(params: list[torch.nn.Parameter]) -> torch.Tensor:
+    """Move ``params`` into one flat tensor and their gradients into one flat gradient.
+
+    Each parameter becomes a view of the returned tensor and its ``.grad`` a view of the
+    returned tensor's ``.grad`` (autograd accumulates into it in place; zero it, never set it
+    to ``None``). An optimizer or a norm over the flat pair is then one kernel instead of one
+    per parameter: for the 64-64 networks here, Adam went from ~150 operator calls per step
+    to ~10. In-place updates of the flat tensor do not bump the parameters' version counters;
+    code caching parameter values must be told (``Policy.invalidate``).
+    """
+    with torch.no_grad():
+        total = sum(p.numel() for p in params)
+        flat = torch.empty(total, dtype=params[0].dtype)
+        flat.grad = torch.zeros(total, dtype=params[0].dtype)
+        offset = 0
+        for p in params:
+            n = p.numel()
+            flat[offset : offset + n].copy_(p.reshape(-1))
+            p.data = flat[offset : offset + n].view_as(p)
+            p.grad = flat.grad[offset : offset + n].view_as(p)
+            offset += n
+    return flat

@@ -64,8 +64,9 @@ class Policy:
         """Raw observations ``(N, obs_dim)`` -> unscaled actions ``(N, act_dim)``, logp ``(N,)``.
 
         Deterministic mode returns the Gaussian mean (evaluation and deployment). Computed in
-        float32 numpy on a copy of the weights (refreshed whenever a parameter changed in
-        place, e.g. by an optimizer step, or was loaded): for one vector step of a 64-64 actor,
+        float32 numpy on a copy of the weights (refreshed when a parameter's version changes,
+        e.g. by ``load_state_dict``, and after :meth:`invalidate`, which the learner calls at
+        the end of every update): for one vector step of a 64-64 actor,
         a few numpy calls cost a fraction of the ~20 torch operator dispatches. The noise still
         comes from :attr:`generator`.
         """
@@ -87,6 +88,11 @@ class Policy:
         z = (action - mean) * np.exp(-log_std)
         logp = -(0.5 * z * z + log_std + np.float32(0.5 * LOG_2PI)).sum(-1)
         return action, logp
+
+    def invalidate(self) -> None:
+        """Weights changed in a way their version counters do not show (flat-buffer updates):
+        the next act() copies them again."""
+        self._numpy_key = None
 
     def _numpy_weights(self) -> tuple:
         net = self.actor.mean_net
