@@ -334,7 +334,8 @@ class OnPolicyCore:
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             for start in range(0, size, bs):
                 mb = shuffled.select(slice(start, start + bs))
-                mse = (self.critics(mb.obs) - mb.target_v.T).square().mean(1)  # (1+K,)
+                err = self.critics(mb.obs) - mb.target_v.T
+                mse = (err * err).mean(1)  # (1+K,)
                 total = (mse * self.critic_mask).sum()
                 if train_actor:
                     mean, log_std = self.actor(mb.obs)

@@ -73,7 +73,9 @@ def gaussian_log_prob(
 ) -> torch.Tensor:
     """Log-density of a diagonal Gaussian, summed over the last axis: ``(B, A) -> (B,)``."""
     z = (action - mean) * torch.exp(-log_std)
-    return -(0.5 * z.square() + log_std + 0.5 * LOG_2PI).sum(-1)
+    # z * z rather than z.square(): no Python scalar to wrap and cast, forward or backward
+    # (this runs on every minibatch; see bench/RESULTS.md).
+    return -(z * z).sum(-1) * 0.5 - (log_std.sum() + 0.5 * LOG_2PI * log_std.shape[-1])
 
 
 def gaussian_kl(
