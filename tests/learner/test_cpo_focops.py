@@ -366,3 +366,22 @@ def test_state_round_trip_continues_identically(algo_cls, config_cls):
         stats.pop("time/update")
         results.append(stats)
     assert results[0] == results[1]
+
+
+def test_cpo_keeps_theta_old_when_the_dual_degenerates(monkeypatch):
+    # lambda* = 0 (possible in case 1 when CG error makes A <= 0) gives 1/lambda = inf: the
+    # step is non-finite, every candidate is rejected, and theta_old must stay as it was.
+    import acpo_learner.algos.cpo as cpo_module
+    from acpo_learner.algos.cpo import CPOSolution
+
+    def degenerate(*args, **kwargs):
+        return CPOSolution(CASE_RECOVERY + 1, -1.0, 1.0, 0.0, 0.0, math.inf, -math.inf)
+
+    monkeypatch.setattr(cpo_module, "solve_cpo_subproblem", degenerate)
+    algo = _tiny(CPO, CPOConfig)
+    theta_before = torch.cat([p.detach().reshape(-1) for p in algo.core.actor.parameters()])
+    _fill_epoch(algo, np.random.default_rng(0), 1.0)
+    stats = algo.update()
+    theta_after = torch.cat([p.detach().reshape(-1) for p in algo.core.actor.parameters()])
+    assert torch.equal(theta_after, theta_before)
+    assert stats["cpo/accepted_index"] == 0

@@ -12,6 +12,7 @@ Step-driven API (``docs/architecture.md`` §4), the same for every algorithm:
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -33,6 +34,8 @@ from acpo_learner.core.networks import (
 from acpo_learner.core.normalizer import RunningNormalizer
 from acpo_learner.core.optim import Adam, clip_grad_norm_, flatten_parameters
 from acpo_learner.core.policy import Policy, sampling_seed
+
+LOGGER = logging.getLogger("acpo_learner")
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,12 @@ class OnPolicyCore:
         return self.buffer.full
 
     def context(self) -> EpochContext:
+        if len(self.window) == 0:
+            LOGGER.warning(
+                "epoch %d: no finished episode in the J_c window yet; multiplier, penalty and "
+                "slack updates are skipped (algorithms.md 1.3)",
+                self.epoch,
+            )
         return EpochContext(
             jc=self.window.mean_cost(), jc_valid=len(self.window) > 0, limits=self.limits
         )

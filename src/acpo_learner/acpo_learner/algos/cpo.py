@@ -227,7 +227,12 @@ class CPO(Algorithm):
             cost_tolerance=max(0.0, -c),
             require_improvement=sol.case > CASE_RECOVERY,
         )
-        final_step = search.step_fraction * step
+        if search.accepted_index == 0 or not bool(torch.isfinite(step).all()):
+            # No acceptable step (or a degenerate dual, e.g. lambda* = 0 gives 1/lambda = inf):
+            # keep theta_old, never 0 * inf = NaN.
+            final_step = torch.zeros_like(step)
+        else:
+            final_step = search.step_fraction * step
         set_flat_params_(params, theta_old + final_step)
         with torch.no_grad():
             pe = self._evaluate(batch)
