@@ -5,7 +5,8 @@ This package is the one place that gives stock ROS message types our meaning:
 * :mod:`acpo_msgs_py.topics`: topic names, types, QoS names and layouts (imports no ROS);
 * :mod:`acpo_msgs_py.qos`: the QoS profiles;
 * :mod:`acpo_msgs_py.codec`: one encode/decode pair per message kind, numpy in and out;
-* :mod:`acpo_msgs_py.params`: config dataclasses declared as ROS parameters and read back.
+* :mod:`acpo_msgs_py.params`: config dataclasses declared as ROS parameters and read back;
+* :mod:`acpo_msgs_py.run`: the ``main()`` every node shares (init, spin, shutdown).
 
 Only the topic table is imported here, so ``import acpo_msgs_py`` needs no ROS install.
 """

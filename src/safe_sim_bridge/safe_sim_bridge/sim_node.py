@@ -24,12 +24,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
-import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError
 from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import LockstepSim, SimConfig, StepOutput, option
 
@@ -254,20 +254,7 @@ class SimNode(LifecycleNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = SimNode()
-    if node.options.autostart and node.sim is None:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 1  # configure failed; the reason is in the log
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(SimNode, lambda node: not node.options.autostart or node.sim is not None, args)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-import rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
 
@@ -47,6 +46,7 @@ from acpo_learner.runner import (
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError
 from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 
 TRANSITION_FIELDS = tuple(f.name for f in dataclasses.fields(Transition))
@@ -299,26 +299,10 @@ class LearnerNode(LifecycleNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = LearnerNode()
-    if node.options.autostart and node.session is None:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 1  # configure failed; the reason is in the log
-    executor = SingleThreadedExecutor()  # the update has its own thread
-    executor.add_node(node)
-    try:
-        executor.spin_until_future_complete(node.done)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.close()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    # Spins until total_steps are trained (node.done); the update has its own thread.
+    return run_node(
+        LearnerNode, lambda node: not node.options.autostart or node.session is not None, args
+    )
 
 
 if __name__ == "__main__":

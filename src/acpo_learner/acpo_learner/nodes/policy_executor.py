@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-import rclpy
 from rclpy.node import Node
 
 from acpo_learner.config import option
@@ -33,6 +32,7 @@ from acpo_learner.core.policy import Policy, sampling_seed
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError
 from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 
 
@@ -181,16 +181,7 @@ class PolicyExecutor(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = PolicyExecutor()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(PolicyExecutor, args=args)
 
 
 if __name__ == "__main__":
