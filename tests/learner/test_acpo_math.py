@@ -159,7 +159,7 @@ def test_quadratic_gradient_is_w_times_cost_surrogate_gradient():
     offset, xi, lam = (torch.tensor([v], dtype=torch.float64) for v in (3.0, -1.0, 0.2))
     logp = torch.tensor(rng.normal(scale=0.1, size=16), requires_grad=True)
     pe = PolicyEval(logp, torch.exp(logp - mb.logp_old), None, None)
-    loss, _ = acpo_actor_loss(mb, pe, config, offset, xi, lam)
+    loss, _ = acpo_actor_loss(mb, pe, config, offset + xi + lam / config.rho)
     (grad_loss,) = torch.autograd.grad(loss, logp)
 
     logp2 = logp.detach().clone().requires_grad_(True)

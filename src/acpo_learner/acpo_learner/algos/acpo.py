@@ -150,21 +150,27 @@ def acpo_actor_loss(
     mb: Batch,
     pe: PolicyEval,
     config: ACPOConfig,
-    offset: torch.Tensor,
-    xi: torch.Tensor,
-    lam: torch.Tensor,
+    shift: torch.Tensor,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_ACPO on a minibatch (§2.2); ``offset`` = Ĵ_c − b, ``xi``, ``lam`` are (K,)."""
+    """Loss_ACPO on a minibatch (§2.2); ``shift`` (K,) = Ĵ_c − b + ξ + λ/ρ, the constant
+    part of the squared term, computed once per policy loop by :func:`proximal_shift`."""
     kappa, rho = config.surrogate_scale, config.rho
     s_r = clipped_reward_surrogate(pe.ratio, mb.adv_r, config.clip)
     if config.cost_clip == "pessimistic_max":
         s_c = pessimistic_cost_surrogate(pe.ratio, mb.adv_c, config.clip)
     else:
         s_c = plain_cost_surrogate(pe.ratio, mb.adv_c)
-    constraint = kappa * s_c + offset
-    proximal = 0.5 * rho * (constraint + xi + lam / rho).square()
-    loss = -kappa * s_r + proximal.sum()
-    return loss, {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.sum().detach()}
+    u = kappa * s_c + shift  # = L_c(θ; B) + ξ + λ/ρ
+    proximal = (0.5 * rho * (u * u)).sum()
+    loss = proximal - kappa * s_r
+    return loss, {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.detach()}
+
+
+def proximal_shift(
+    offset: np.ndarray, xi: np.ndarray, lam: np.ndarray, rho: float
+) -> torch.Tensor:
+    """The constant ``Ĵ_c − b + ξ + λ/ρ`` (K,) inside the squared term of Loss_ACPO."""
+    return torch.as_tensor(np.asarray(offset) + xi + lam / rho, dtype=torch.float32)
 
 
 class ACPO(Algorithm):
@@ -205,17 +211,15 @@ class ACPO(Algorithm):
             if ctx.jc_valid:
                 self.admm, last_info = admm_step(self.admm, residual, cfg, sigma)
 
-        offset_t = torch.as_tensor(offset, dtype=torch.float32)
         # ξ and λ are constants of the policy loop (they change between passes only with
-        # admm_update=per_pass); keep float32 copies instead of converting per minibatch.
-        admm_tensors: dict[str, Any] = {}
+        # admm_update=per_pass): the shift is recomputed only when the ADMM state changes.
+        shift: dict[str, Any] = {}
 
         def loss(mb: Batch, pe: PolicyEval):
-            if admm_tensors.get("state") is not self.admm:
-                admm_tensors["state"] = self.admm
-                admm_tensors["xi"] = torch.as_tensor(self.admm.xi, dtype=torch.float32)
-                admm_tensors["lam"] = torch.as_tensor(self.admm.lam, dtype=torch.float32)
-            return acpo_actor_loss(mb, pe, cfg, offset_t, admm_tensors["xi"], admm_tensors["lam"])
+            if shift.get("state") is not self.admm:
+                shift["state"] = self.admm
+                shift["value"] = proximal_shift(offset, self.admm.xi, self.admm.lam, cfg.rho)
+            return acpo_actor_loss(mb, pe, cfg, shift["value"])
 
         per_pass = cfg.admm_update == "per_pass"
         stats.update(core.policy_loop(batch, loss, on_pass_end=admm if per_pass else None))

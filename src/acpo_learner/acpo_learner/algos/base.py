@@ -30,9 +30,15 @@ from acpo_learner.core.networks import (
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
+    gaussian_log_prob_from_z,
 )
 from acpo_learner.core.normalizer import RunningNormalizer
-from acpo_learner.core.optim import Adam, clip_grad_norm_, flatten_parameters
+from acpo_learner.core.optim import (
+    Adam,
+    clip_grad_norm_,
+    flatten_parameters,
+    parameter_major_index,
+)
 from acpo_learner.core.policy import Policy, sampling_seed
 
 LOGGER = logging.getLogger("acpo_learner")
@@ -134,17 +140,44 @@ class PolicyEval(NamedTuple):
 ActorLoss = Callable[[Batch, PolicyEval], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 
 
+class _ClippedSurrogate(torch.autograd.Function):
+    """Mean over samples of ``min`` (or, pessimistic, ``max``) of ``(r A, clip(r) A)``.
+
+    The backward is written out: d/dr = A where the unclipped term is the one selected
+    (ties included), 0 where the clipped one is. That is exactly what autograd derives
+    through min/clamp (a test compares them), in one node instead of about twelve operator
+    calls; it runs for every surrogate of every minibatch.
+    """
+
+    @staticmethod
+    def forward(ctx, ratio, adv, clip, pessimistic):
+        r = ratio if adv.dim() == 1 else ratio.unsqueeze(-1)
+        unclipped = r * adv
+        clipped = torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv
+        if pessimistic:
+            value, selected = torch.maximum(unclipped, clipped), unclipped >= clipped
+        else:
+            value, selected = torch.minimum(unclipped, clipped), unclipped <= clipped
+        ctx.save_for_backward(adv * selected)
+        return value.mean(0)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (slope,) = ctx.saved_tensors
+        g = slope * (grad / slope.shape[0])
+        return (g if g.dim() == 1 else g.sum(-1)), None, None, None
+
+
 def clipped_reward_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
     """S_r: mean of min(r A, clip(r) A) (to be maximised), §1.1."""
-    return torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
+    return _ClippedSurrogate.apply(ratio, adv, clip, False)
 
 
 def pessimistic_cost_surrogate(
     ratio: torch.Tensor, adv_c: torch.Tensor, clip: float
 ) -> torch.Tensor:
     """S_c per constraint: mean of max(r A_c, clip(r) A_c), ``adv_c (B, K) -> (K,)``, §1.1."""
-    r = ratio.unsqueeze(-1)
-    return torch.max(r * adv_c, torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv_c).mean(0)
+    return _ClippedSurrogate.apply(ratio, adv_c, clip, True)
 
 
 def plain_cost_surrogate(ratio: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
@@ -186,19 +219,15 @@ class OnPolicyCore:
         self.actor = self.policy.actor
         # One flat parameter/gradient buffer per network: Adam, the actor's gradient norm and
         # the critics' L2 term run as single kernels (the update's largest cost otherwise).
+        # The critics' buffer is head-major, so per-head norms are a reshape.
         self.actor_flat = flatten_parameters(list(self.actor.parameters()))
-        self.critic_flat = flatten_parameters(list(self.critics.parameters()))
-        # Head of every element of the flat critic buffer (each parameter is head-major).
-        self.critic_head_index = torch.cat(
-            [
-                torch.arange(1 + num_costs).repeat_interleave(p.numel() // (1 + num_costs))
-                for p in self.critics.parameters()
-            ]
-        )
+        self.critic_flat = flatten_parameters(list(self.critics.parameters()), 1 + num_costs)
         self.actor_optimizer = Adam([self.actor_flat], lr=config.actor_lr)
         self.critic_optimizer = Adam([self.critic_flat], lr=config.critic_lr)
         # Heads that are trained: the reward critic always, the cost critics unless disabled.
         self.critic_mask = torch.tensor([1.0] + [float(train_cost_critics)] * num_costs)
+        self._all_heads_trained = bool(self.critic_mask.all())
+        self._critic_l2_scale = (2.0 * config.critic_l2) * self.critic_mask.unsqueeze(1)
         self.normalizer = RunningNormalizer(obs_dim, clip=config.obs_clip)
         self.buffer = RolloutBuffer(
             config.steps_per_epoch // num_envs,
@@ -329,8 +358,7 @@ class OnPolicyCore:
         pass that did not trigger the early stop (ACPO's ``admm_update=per_pass``).
 
         Actor and critics have disjoint parameters and the actor loss does not depend on the
-        critics, so one backward pass of the summed losses gives each exactly its own gradient
-        (the spec's "critics then actor" order is the same computation).
+        critics, so the order of the two steps within a minibatch does not change the result.
         """
         cfg = self.config
         size, bs = batch.size, cfg.batch_size
@@ -338,39 +366,14 @@ class OnPolicyCore:
         rows: list[torch.Tensor] = []  # per minibatch: the actor loss statistics, stacked
         mse_rows: list[torch.Tensor] = []  # per minibatch: each critic head's MSE
         minibatches, passes, kl, stopped = 0, 0, 0.0, False
-        all_heads_trained = bool(self.critic_mask.all())
         for pass_index in range(cfg.update_iters):
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             for start in range(0, size, bs):
                 mb = shuffled.select(slice(start, start + bs))
-                err = self.critics(mb.obs) - mb.target_v.T
-                mse = (err * err).mean(1)  # (1+K,)
-                total = (mse * self.critic_mask).sum()
+                mse_rows.append(self._critic_step(mb))
                 if train_actor:
-                    mean, log_std = self.actor(mb.obs)
-                    logp = gaussian_log_prob(mb.act, mean, log_std)
-                    ratio = torch.exp(logp - mb.logp_old)
-                    loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
-                    if cfg.entropy_coef:
-                        loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
-                    total = total + loss
-                    loss_stats["loss/policy"] = loss
-                    keys = keys or list(loss_stats)
-                    with torch.no_grad():
-                        rows.append(torch.stack(list(loss_stats.values())))
-                mse_rows.append(mse.detach())
-                self.actor_optimizer.zero_grad()
-                self.critic_optimizer.zero_grad()
-                total.backward()
-                if all_heads_trained:
-                    self.critic_flat.grad.add_(self.critic_flat, alpha=2.0 * cfg.critic_l2)
-                else:
-                    self.critics.add_l2_grad_(cfg.critic_l2, self.critic_mask)
-                self._clip_critic_heads(cfg.max_grad_norm)
-                self.critic_optimizer.step()
-                if train_actor:
-                    clip_grad_norm_([self.actor_flat], cfg.max_grad_norm)
-                    self.actor_optimizer.step()
+                    row, keys = self._actor_step(mb, actor_loss)
+                    rows.append(row)
                 minibatches += 1
             passes = pass_index + 1
             if train_actor:
@@ -398,14 +401,94 @@ class OnPolicyCore:
         return stats
 
     @torch.no_grad()
+    def _critic_step(self, mb: Batch) -> torch.Tensor:
+        """One Adam step of every trained critic head on ``mb``; returns each head's MSE."""
+        mse = self._critic_gradient(mb)
+        self._clip_critic_heads(self.config.max_grad_norm)
+        self.critic_optimizer.step()
+        return mse
+
+    @torch.no_grad()
+    def _critic_gradient(self, mb: Batch) -> torch.Tensor:
+        """Write the critics' gradient on ``mb`` into their flat buffer; return each head's MSE.
+
+        Loss per head: MSE(V(s), target) + critic_l2 * sum(param^2) (§1.4). The gradient is
+        computed by hand (:meth:`StackedCritics.backward_into`, checked against autograd by a
+        test): dMSE/dV = 2 (V - target) / B.
+        """
+        cfg = self.config
+        outputs = self.critics.forward_saving(mb.obs)
+        err = outputs[-1].squeeze(-1) - mb.target_v.T  # (1+K, B)
+        mse = (err * err).mean(1)
+        grad = err * self._critic_grad_scale(mb.size)
+        self.critics.backward_into(outputs, grad.unsqueeze(-1))
+        if self._all_heads_trained:
+            self.critic_flat.grad.add_(self.critic_flat, alpha=2.0 * cfg.critic_l2)
+        else:  # untrained heads (PPO's cost critic) keep a zero gradient
+            heads = self.critic_flat.grad.view(1 + self.num_costs, -1)
+            heads.addcmul_(self.critic_flat.view_as(heads), self._critic_l2_scale)
+        return mse
+
+    def _critic_grad_scale(self, b: int) -> torch.Tensor | float:
+        """2/B per trained head (0 for untrained ones): dMSE/dV = scale * (V - target)."""
+        if self._all_heads_trained:
+            return 2.0 / b
+        return (2.0 / b) * self.critic_mask.unsqueeze(1)
+
+    def _actor_step(self, mb: Batch, actor_loss: ActorLoss) -> tuple[torch.Tensor, list[str]]:
+        """One Adam step of the actor on ``mb`` with the algorithm's loss; returns its
+        statistics (the loss's own, then ``loss/policy``) stacked, and their names."""
+        stats = self._actor_gradient(mb, actor_loss)
+        clip_grad_norm_([self.actor_flat], self.config.max_grad_norm)
+        self.actor_optimizer.step()
+        return stats
+
+    def _actor_gradient(self, mb: Batch, actor_loss: ActorLoss) -> tuple[torch.Tensor, list[str]]:
+        """Write the actor's gradient of ``actor_loss`` on ``mb`` into its flat buffer.
+
+        Autograd runs only from the loss back to its inputs: the log-probabilities (and the
+        ratio computed from them), the Gaussian's mean and its log-std. The rest of the chain
+        is written by hand: d logp/d mean = z / std and d logp/d log_std = z^2 - 1 with
+        z = (a - mean) / std, then the MLP trunk (:meth:`DenseMLP.backward_into`). A test
+        checks the result against autograd through the whole actor.
+        """
+        cfg = self.config
+        net, log_std_param = self.actor.mean_net, self.actor.log_std
+        outputs = net.forward_saving(mb.obs)
+        with torch.no_grad():
+            inv_std = torch.exp(-log_std_param)
+            z = (mb.act - outputs[-1]) * inv_std
+            logp = gaussian_log_prob_from_z(z, log_std_param)
+        mean = outputs[-1].requires_grad_()
+        log_std = log_std_param.detach().requires_grad_()
+        logp.requires_grad_()
+        ratio = torch.exp(logp - mb.logp_old)
+        loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
+        if cfg.entropy_coef:
+            loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
+        loss.backward()
+        with torch.no_grad():
+            g_logp = logp.grad if logp.grad is not None else torch.zeros_like(logp)
+            g_z = g_logp.unsqueeze(-1) * z
+            g_mean = g_z * inv_std
+            if mean.grad is not None:
+                g_mean += mean.grad
+            g_log_std = log_std_param.grad
+            torch.sum(g_z * z, 0, out=g_log_std)
+            g_log_std -= g_logp.sum()
+            if log_std.grad is not None:
+                g_log_std += log_std.grad
+            net.backward_into(outputs, g_mean)
+            return torch.stack([*loss_stats.values(), loss]), [*loss_stats, "loss/policy"]
+
+    @torch.no_grad()
     def _clip_critic_heads(self, max_norm: float) -> None:
         """Clip each critic head's gradient norm to ``max_norm`` separately (what
         ``StackedCritics.clip_grad_norm_per_head`` does), in a few kernels on the flat buffer."""
-        grad = self.critic_flat.grad
-        index = self.critic_head_index
-        squares = torch.zeros(1 + self.num_costs).index_add_(0, index, grad * grad)
-        coef = torch.clamp(max_norm / (squares.sqrt() + 1e-6), max=1.0)
-        grad.mul_(coef[index])
+        heads = self.critic_flat.grad.view(1 + self.num_costs, -1)
+        norms = torch.linalg.vector_norm(heads, dim=1, keepdim=True)
+        if float(norms.max()) + 1e-6 > max_norm:  # else every factor is 1: skip the kernels
+            heads.mul_(torch.clamp(max_norm / (norms + 1e-6), max=1.0))
 
     def ratio_stats(self, batch: Batch) -> dict[str, float]:
         """How far the updated policy moved: ratio min/mean/max and clip fraction over D."""
@@ -475,6 +558,7 @@ class OnPolicyCore:
             "critics": self.critics.state_dict(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
+            "critic_layout": "head_major",
             "normalizer": self.normalizer.state_dict(),
             "window": self.window.state_dict(),
             "shuffle_rng": self.shuffle_generator.get_state(),
@@ -488,6 +572,13 @@ class OnPolicyCore:
         self.critics.load_state_dict(state["critics"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        if state.get("critic_layout") != "head_major":
+            # Saved before the critics' flat buffer became head-major: reorder the moments.
+            shapes = [p.shape for p in self.critics.parameters()]
+            index = parameter_major_index(shapes, 1 + self.num_costs)
+            opt = self.critic_optimizer
+            opt.exp_avg = [opt.exp_avg[0][index]]
+            opt.exp_avg_sq = [opt.exp_avg_sq[0][index]]
         self.normalizer.load_state_dict(state["normalizer"])
         if self.config.obs_normalize and self.normalizer.count:
             self.policy.set_normalizer(*self.normalizer.scale())

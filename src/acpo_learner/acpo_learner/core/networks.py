@@ -7,6 +7,10 @@
   has its own weights, so this is exactly ``H`` separate critics, computed in one pass: it cuts
   the per-minibatch operator count, which dominates CPU training time for 64-64 networks.
 
+Both also have a hand-written backward (:func:`mlp_forward_saving`, :func:`mlp_backward_into`)
+that the training loop uses instead of autograd for the MLP trunk: the same arithmetic as
+autograd's (a test compares them), in about a third of the operator calls.
+
 Weights use PyTorch's default ``nn.Linear`` initialisation, Kaiming-uniform with a = sqrt(5),
 which is what OmniSafe's ``kaiming_uniform`` option gives (biases U(±1/sqrt(fan_in))).
 """
@@ -21,6 +25,7 @@ import torch
 from torch import nn
 
 LOG_2PI = math.log(2.0 * math.pi)
+_tanh_backward = torch.ops.aten.tanh_backward
 
 
 def _uniform_init(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
@@ -46,6 +51,14 @@ class DenseMLP(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(fan_out)))
             _uniform_init(self.weights[-1], self.biases[-1], fan_in)
 
+    def forward_saving(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """:func:`mlp_forward_saving` of this MLP: ``[x, h_1, ..., y]``, no autograd."""
+        return mlp_forward_saving(self.weights, self.biases, x)
+
+    def backward_into(self, outputs: Sequence[torch.Tensor], grad_y: torch.Tensor) -> None:
+        """Write this MLP's parameter gradients for ``dL/dy = grad_y`` (overwriting)."""
+        mlp_backward_into(self.weights, self.biases, outputs, grad_y)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -53,6 +66,50 @@ class DenseMLP(nn.Module):
             if i < last:
                 x = torch.tanh(x)
         return x
+
+
+@torch.no_grad()
+def mlp_forward_saving(
+    weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor], x: torch.Tensor
+) -> list[torch.Tensor]:
+    """Forward pass of a tanh MLP without autograd, keeping what the backward needs.
+
+    ``weights[i]`` is ``(in, out)``, or ``(H, in, out)`` for ``H`` stacked MLPs (then ``x`` is
+    ``(H, B, in)`` and biases ``(H, 1, out)``). Returns ``[x, h_1, ..., h_L, y]``: the input,
+    every hidden layer's tanh output and the linear output.
+    """
+    linear = torch.baddbmm if x.dim() == 3 else torch.addmm
+    outputs = [x]
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        x = linear(b, x, w)
+        if i < last:
+            x = torch.tanh(x)
+        outputs.append(x)
+    return outputs
+
+
+@torch.no_grad()
+def mlp_backward_into(
+    weights: Sequence[torch.Tensor],
+    biases: Sequence[torch.Tensor],
+    outputs: Sequence[torch.Tensor],
+    grad_y: torch.Tensor,
+) -> None:
+    """Backward pass of :func:`mlp_forward_saving` given ``dL/dy``: writes ``dL/dW`` and
+    ``dL/db`` into each parameter's ``.grad`` (overwriting it; allocated if missing)."""
+    batched = grad_y.dim() == 3
+    matmul = torch.bmm if batched else torch.mm
+    grad = grad_y
+    for i in range(len(weights) - 1, -1, -1):
+        w, b = weights[i], biases[i]
+        for p in (w, b):
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        matmul(outputs[i].transpose(-2, -1), grad, out=w.grad)
+        torch.sum(grad, dim=-2, keepdim=batched, out=b.grad)
+        if i:
+            grad = _tanh_backward(matmul(grad, w.transpose(-2, -1)), outputs[i])
 
 
 class GaussianActor(nn.Module):
@@ -72,7 +129,11 @@ def gaussian_log_prob(
     action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
 ) -> torch.Tensor:
     """Log-density of a diagonal Gaussian, summed over the last axis: ``(B, A) -> (B,)``."""
-    z = (action - mean) * torch.exp(-log_std)
+    return gaussian_log_prob_from_z((action - mean) * torch.exp(-log_std), log_std)
+
+
+def gaussian_log_prob_from_z(z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """:func:`gaussian_log_prob` given the standardized sample ``z = (a - mean) / std``."""
     # z * z rather than z.square(): no Python scalar to wrap and cast, forward or backward
     # (this runs on every minibatch; see bench/RESULTS.md).
     return -(z * z).sum(-1) * 0.5 - (log_std.sum() + 0.5 * LOG_2PI * log_std.shape[-1])
@@ -109,6 +170,15 @@ class StackedCritics(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(heads, fan_in, fan_out)))
             self.biases.append(nn.Parameter(torch.empty(heads, 1, fan_out)))
             _uniform_init(self.weights[-1], self.biases[-1], fan_in)
+
+    def forward_saving(self, obs: torch.Tensor) -> list[torch.Tensor]:
+        """:func:`mlp_forward_saving` of all heads: ``[x, h_1, ..., v]``, ``v`` ``(H, B, 1)``."""
+        x = obs.unsqueeze(0).expand(self.heads, *obs.shape)
+        return mlp_forward_saving(self.weights, self.biases, x)
+
+    def backward_into(self, outputs: Sequence[torch.Tensor], grad_v: torch.Tensor) -> None:
+        """Write every head's parameter gradients for ``dL/dv = grad_v (H, B, 1)``."""
+        mlp_backward_into(self.weights, self.biases, outputs, grad_v)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs.unsqueeze(0).expand(self.heads, *obs.shape)

@@ -5,7 +5,7 @@ Same mathematics as ``torch.optim.Adam`` (no weight decay, no amsgrad) and
 for 64-64 networks, the bookkeeping around ``torch.optim`` (hooks, dtype/device checks, one
 ``.to()`` per tensor) costs several times the arithmetic: with two optimizers stepping after
 every minibatch it was the largest item of the update profile (``bench/RESULTS.md``). The
-arithmetic itself runs as a handful of ``torch._foreach_*`` kernels over all parameters.
+arithmetic itself runs as PyTorch's fused Adam kernel over all parameters.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ class Adam:
         self.step_count = 0
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self._step_tensor = torch.zeros(())  # the fused kernel reads the step count from it
 
     def zero_grad(self) -> None:
         """Zero the gradients in place (they may be views of a flat buffer, see
@@ -41,19 +42,29 @@ class Adam:
 
     @torch.no_grad()
     def step(self) -> None:
-        """One update with the gradients in ``p.grad`` (all parameters must have one)."""
-        grads = [p.grad for p in self.params]
-        beta1, beta2 = self.betas
+        """One update with the gradients in ``p.grad`` (all parameters must have one).
+
+        Runs PyTorch's fused CPU Adam kernel (what ``torch.optim.Adam(fused=True)`` calls):
+        one operator call per step instead of seven ``_foreach`` ones.
+        """
         self.step_count += 1
-        torch._foreach_lerp_(self.exp_avg, grads, 1.0 - beta1)
-        torch._foreach_mul_(self.exp_avg_sq, beta2)
-        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - beta2)
-        bias1 = 1.0 - beta1**self.step_count
-        bias2_sqrt = math.sqrt(1.0 - beta2**self.step_count)
-        denom = torch._foreach_sqrt(self.exp_avg_sq)
-        torch._foreach_div_(denom, bias2_sqrt)
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / bias1)
+        self._step_tensor.fill_(self.step_count)
+        beta1, beta2 = self.betas
+        torch._fused_adam_(
+            self.params,
+            [p.grad for p in self.params],
+            self.exp_avg,
+            self.exp_avg_sq,
+            [],
+            [self._step_tensor] * len(self.params),
+            lr=self.lr,
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=0.0,
+            eps=self.eps,
+            amsgrad=False,
+            maximize=False,
+        )
 
     def state_dict(self) -> dict:
         return {
@@ -82,14 +93,22 @@ class Adam:
 
 @torch.no_grad()
 def clip_grad_norm_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
-    """Scale the gradients of ``params`` so that their joint L2 norm is at most ``max_norm``."""
+    """Scale the gradients of ``params`` so that their joint L2 norm is at most ``max_norm``.
+
+    The factor is ``min(1, max_norm / (norm + 1e-6))``, as in PyTorch's; gradients that need
+    no scaling are left alone rather than multiplied by 1 (same result, two kernels fewer).
+    """
     grads = [p.grad for p in params]
-    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+    if len(grads) == 1:
+        total = torch.linalg.vector_norm(grads[0])
+    else:
+        total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    if float(total) + 1e-6 > max_norm:
+        torch._foreach_mul_(grads, max_norm / (total + 1e-6))
     return total
 
 
-def flatten_parameters(params: list[torch.nn.Parameter]) -> torch.Tensor:
+def flatten_parameters(params: list[torch.nn.Parameter], heads: int = 1) -> torch.Tensor:
     """Move ``params`` into one flat tensor and their gradients into one flat gradient.
 
     Each parameter becomes a view of the returned tensor and its ``.grad`` a view of the
@@ -98,16 +117,41 @@ def flatten_parameters(params: list[torch.nn.Parameter]) -> torch.Tensor:
     per parameter: for the 64-64 networks here, Adam went from ~150 operator calls per step
     to ~10. In-place updates of the flat tensor do not bump the parameters' version counters;
     code caching parameter values must be told (``Policy.invalidate``).
+
+    With ``heads = H`` every parameter has a leading head axis (shape ``(H, ...)``) and the
+    buffer is laid out head-major: ``flat.view(H, -1)[h]`` holds all of head ``h``'s
+    parameters, so per-head norms and scalings are a reshape and one kernel.
     """
+    if heads != 1 and any(p.shape[0] != heads for p in params):
+        raise ValueError(f"every parameter needs a leading axis of {heads} heads")
     with torch.no_grad():
-        total = sum(p.numel() for p in params)
-        flat = torch.empty(total, dtype=params[0].dtype)
-        flat.grad = torch.zeros(total, dtype=params[0].dtype)
+        per_head = sum(p.numel() for p in params) // heads
+        flat = torch.empty(heads * per_head, dtype=params[0].dtype)
+        flat.grad = torch.zeros(heads * per_head, dtype=params[0].dtype)
+        table, grad_table = flat.view(heads, per_head), flat.grad.view(heads, per_head)
         offset = 0
         for p in params:
-            n = p.numel()
-            flat[offset : offset + n].copy_(p.reshape(-1))
-            p.data = flat[offset : offset + n].view_as(p)
-            p.grad = flat.grad[offset : offset + n].view_as(p)
+            n = p.numel() // heads
+            view = table[:, offset : offset + n].view(p.shape)
+            view.copy_(p)
+            p.data = view
+            p.grad = grad_table[:, offset : offset + n].view(p.shape)
             offset += n
     return flat
+
+
+def parameter_major_index(shapes: list[torch.Size], heads: int) -> torch.Tensor:
+    """For a head-major flat buffer (``flatten_parameters(..., heads)``), the position each of
+    its elements has in the parameter-major buffer (``heads = 1``) of the same parameters:
+    ``head_major = parameter_major[index]``. Converts optimizer moments saved in the old
+    layout."""
+    sizes = [math.prod(s) for s in shapes]
+    per_head = sum(sizes) // heads
+    index = torch.empty(heads, per_head, dtype=torch.long)
+    start = offset = 0
+    for size in sizes:
+        n = size // heads
+        index[:, offset : offset + n] = torch.arange(start, start + size).view(heads, n)
+        start += size
+        offset += n
+    return index.view(-1)

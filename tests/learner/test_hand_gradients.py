@@ -1,0 +1,215 @@
+"""The training loop's hand-written gradients against autograd.
+
+The update computes the MLP trunks' backward passes, the log-probability chain and the clipped
+surrogates' derivatives by hand (``core/networks.py``, ``algos/base.py``); every one of them
+must equal what autograd derives from the plain forward formulas.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from acpo_learner.algos.base import (
+    Batch,
+    OnPolicyConfig,
+    OnPolicyCore,
+    PolicyEval,
+    clipped_reward_surrogate,
+    pessimistic_cost_surrogate,
+)
+from acpo_learner.algos.focops import FOCOPSConfig, focops_actor_loss
+from acpo_learner.core.networks import (
+    DenseMLP,
+    StackedCritics,
+    gaussian_entropy,
+    gaussian_log_prob,
+)
+from acpo_learner.core.optim import flatten_parameters, parameter_major_index
+
+
+def _autograd_grads(module: torch.nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
+    return list(torch.autograd.grad(loss, list(module.parameters())))
+
+
+@pytest.mark.parametrize("hidden", [(8,), (8, 5), (7, 6, 4)])
+def test_dense_mlp_backward_matches_autograd(hidden):
+    torch.manual_seed(0)
+    net = DenseMLP(5, hidden, 3).double()
+    x, grad_y = torch.randn(11, 5, dtype=torch.float64), torch.randn(11, 3, dtype=torch.float64)
+    outputs = net.forward_saving(x)
+    torch.testing.assert_close(outputs[-1], net(x))
+    net.backward_into(outputs, grad_y)
+    expected = _autograd_grads(net, (net(x) * grad_y).sum())
+    for p, g in zip(net.parameters(), expected, strict=True):
+        torch.testing.assert_close(p.grad, g, rtol=1e-12, atol=1e-12)
+
+
+def test_stacked_critics_backward_matches_autograd_on_a_head_major_buffer():
+    torch.manual_seed(1)
+    critics = StackedCritics(3, 4, (6, 5)).double()
+    flat = flatten_parameters(list(critics.parameters()), heads=3)
+    obs = torch.randn(9, 4, dtype=torch.float64)
+    grad_v = torch.randn(3, 9, dtype=torch.float64)
+    outputs = critics.forward_saving(obs)
+    torch.testing.assert_close(outputs[-1].squeeze(-1), critics(obs))
+    critics.backward_into(outputs, grad_v.unsqueeze(-1))
+    expected = _autograd_grads(critics, (critics(obs) * grad_v).sum())
+    for p, g in zip(critics.parameters(), expected, strict=True):
+        torch.testing.assert_close(p.grad, g, rtol=1e-12, atol=1e-12)
+    # Head-major: row h of the flat gradient is head h's gradient, parameter after parameter.
+    rows = flat.grad.view(3, -1)
+    for h in range(3):
+        torch.testing.assert_close(rows[h], torch.cat([g[h].reshape(-1) for g in expected]))
+
+
+def test_parameter_major_index_reorders_an_old_flat_buffer():
+    torch.manual_seed(2)
+    params = [torch.randn(2, 3, 4), torch.randn(2, 1, 4), torch.randn(2, 4, 1)]
+    old = torch.cat([p.reshape(-1) for p in params])  # parameter-major (the former layout)
+    new = torch.cat([torch.cat([p[h].reshape(-1) for p in params]) for h in range(2)])
+    index = parameter_major_index([p.shape for p in params], heads=2)
+    torch.testing.assert_close(old[index], new, rtol=0, atol=0)
+
+
+def _ratios_with_clipped_and_boundary_values() -> torch.Tensor:
+    # Inside the clip range, outside on both sides, and exactly on both boundaries.
+    values = [0.5, 0.79, 0.8, 0.95, 1.0, 1.1, 1.2, 1.21, 1.7, 0.3, 1.05, 0.81]
+    return torch.tensor(values, dtype=torch.float64)
+
+
+def test_clipped_surrogates_have_autograds_value_and_gradient():
+    rng = np.random.default_rng(3)
+    ratio0 = _ratios_with_clipped_and_boundary_values()
+    adv = torch.tensor(rng.normal(size=12))
+    adv_c = torch.tensor(rng.normal(size=(12, 2)))
+    clip = 0.2
+
+    r = ratio0.clone().requires_grad_()
+    ours = clipped_reward_surrogate(r, adv, clip)
+    (g_ours,) = torch.autograd.grad(ours, r)
+    r = ratio0.clone().requires_grad_()
+    theirs = torch.min(r * adv, torch.clamp(r, 1 - clip, 1 + clip) * adv).mean()
+    (g_theirs,) = torch.autograd.grad(theirs, r)
+    torch.testing.assert_close(ours, theirs)
+    torch.testing.assert_close(g_ours, g_theirs)
+    assert (g_theirs == 0).any() and (g_theirs != 0).any()  # both kinds of sample are present
+
+    weights = torch.tensor([0.7, -1.3], dtype=torch.float64)
+    r = ratio0.clone().requires_grad_()
+    ours = pessimistic_cost_surrogate(r, adv_c, clip)
+    (g_ours,) = torch.autograd.grad((ours * weights).sum(), r)
+    r = ratio0.clone().requires_grad_()
+    rc = r.unsqueeze(-1)
+    theirs = torch.max(rc * adv_c, torch.clamp(rc, 1 - clip, 1 + clip) * adv_c).mean(0)
+    (g_theirs,) = torch.autograd.grad((theirs * weights).sum(), r)
+    torch.testing.assert_close(ours, theirs)
+    torch.testing.assert_close(g_ours, g_theirs)
+
+    # And a numerical check away from the kinks.
+    r = torch.tensor([0.5, 0.9, 1.1, 1.5], dtype=torch.float64, requires_grad=True)
+    a = torch.tensor([1.0, -2.0, 0.5, 3.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda x: clipped_reward_surrogate(x, a, clip), (r,))
+    assert torch.autograd.gradcheck(
+        lambda x: pessimistic_cost_surrogate(x, a.unsqueeze(-1), clip), (r,)
+    )
+
+
+def _core_and_minibatch(config: OnPolicyConfig, train_cost_critics: bool = True):
+    core = OnPolicyCore(config, 5, 3, 2, 2, seed=0, train_cost_critics=train_cost_critics)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        core.actor.log_std.copy_(torch.tensor([0.2, -0.3, 0.1]))
+        obs = torch.randn(13, 5)
+        mean_old, log_std_old = core.actor(obs)
+        mean_old, log_std_old = mean_old.detach(), log_std_old.detach().clone()
+    mb = Batch(
+        obs=obs,
+        act=mean_old + torch.randn(13, 3),
+        logp_old=torch.randn(13) * 0.1 - 4.0,
+        adv_r=torch.randn(13),
+        adv_c=torch.randn(13, 2),
+        target_v=torch.randn(13, 3),
+        mean_old=mean_old + 0.05 * torch.randn(13, 3),
+        log_std_old=log_std_old + 0.05,
+    )
+    return core, mb
+
+
+def test_actor_gradient_matches_autograd_through_the_whole_actor():
+    # FOCOPS's loss uses the ratio and the mean and log-std directly (its KL term); the
+    # entropy bonus adds another direct log-std term.
+    config = FOCOPSConfig(steps_per_epoch=8, entropy_coef=0.05)
+    core, mb = _core_and_minibatch(config)
+    nu = torch.tensor(0.3)
+
+    def loss_fn(batch, pe):
+        return focops_actor_loss(batch, pe, nu, temperature=1.5, eta=0.02, adv_norm=True)
+
+    row, keys = core._actor_gradient(mb, loss_fn)
+    ours = [p.grad.clone() for p in core.actor.parameters()]
+
+    mean, log_std = core.actor(mb.obs)
+    logp = gaussian_log_prob(mb.act, mean, log_std)
+    ratio = torch.exp(logp - mb.logp_old)
+    loss, _ = loss_fn(mb, PolicyEval(logp, ratio, mean, log_std))
+    loss = loss - config.entropy_coef * gaussian_entropy(log_std)
+    expected = _autograd_grads(core.actor, loss)
+    for g_ours, g_ref in zip(ours, expected, strict=True):
+        torch.testing.assert_close(g_ours, g_ref, rtol=1e-5, atol=1e-6)
+    assert keys[-1] == "loss/policy"
+    assert float(row[-1]) == pytest.approx(float(loss.detach()), rel=1e-6)
+
+
+@pytest.mark.parametrize("train_cost_critics", [True, False])
+def test_critic_gradient_matches_autograd_with_l2_and_untrained_heads(train_cost_critics):
+    config = OnPolicyConfig(steps_per_epoch=8, critic_l2=0.01)
+    core, mb = _core_and_minibatch(config, train_cost_critics)
+    mse = core._critic_gradient(mb)
+    ours = [p.grad.clone() for p in core.critics.parameters()]
+
+    values = core.critics(mb.obs)  # (3, B)
+    per_head = ((values - mb.target_v.T) ** 2).mean(1)
+    torch.testing.assert_close(mse, per_head.detach())
+    mask = torch.tensor([1.0, float(train_cost_critics), float(train_cost_critics)])
+    l2 = sum((p.reshape(3, -1) ** 2).sum(1) for p in core.critics.parameters())
+    loss = ((per_head + config.critic_l2 * l2) * mask).sum()
+    expected = _autograd_grads(core.critics, loss)
+    for g_ours, g_ref in zip(ours, expected, strict=True):
+        torch.testing.assert_close(g_ours, g_ref, rtol=1e-5, atol=1e-6)
+    if not train_cost_critics:
+        assert all(float(g[1:].abs().max()) == 0.0 for g in ours)
+
+
+def test_critic_moments_saved_in_the_old_layout_are_reordered_on_load():
+    config = OnPolicyConfig(steps_per_epoch=8)
+    core, mb = _core_and_minibatch(config)
+    core._critic_step(mb)
+    core._critic_step(mb)
+    state = core.state_dict()
+    saved = state["critic_optimizer"]
+
+    def parameter_major(flat: torch.Tensor) -> torch.Tensor:
+        # The layout before the buffer became head-major: parameter after parameter.
+        chunks, offset = [], 0
+        for p in core.critics.parameters():
+            n = p.numel() // 3
+            chunks.append(flat.view(3, -1)[:, offset : offset + n].reshape(-1))
+            offset += n
+        return torch.cat(chunks)
+
+    legacy = {k: v for k, v in state.items() if k != "critic_layout"}
+    legacy["critic_optimizer"] = {
+        **saved,
+        "exp_avg": [parameter_major(saved["exp_avg"][0])],
+        "exp_avg_sq": [parameter_major(saved["exp_avg_sq"][0])],
+    }
+    assert not torch.equal(legacy["critic_optimizer"]["exp_avg"][0], saved["exp_avg"][0])
+    for loaded_state in (state, legacy):
+        fresh, _ = _core_and_minibatch(config)
+        fresh.load_state_dict(loaded_state)
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(
+                getattr(fresh.critic_optimizer, name)[0], saved[name][0], rtol=0, atol=0
+            )
