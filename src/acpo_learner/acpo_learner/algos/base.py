@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -112,6 +112,13 @@ class Batch(NamedTuple):
         """Rows ``index`` of every per-sample field (``log_std_old`` is shared)."""
         *per_sample, log_std_old = self
         return Batch(*(v[index] for v in per_sample), log_std_old)
+
+    def minibatches(self, size: int) -> Iterator[Batch]:
+        """Consecutive minibatches of ``size`` rows (the last one may be smaller): one split
+        per field rather than one slice per field and minibatch."""
+        *per_sample, log_std_old = self
+        for rows in zip(*(v.split(size) for v in per_sample), strict=True):
+            yield Batch(*rows, log_std_old)
 
 
 @dataclass(frozen=True)
@@ -238,6 +245,18 @@ class OnPolicyCore:
             config.cost_gamma,
         )
         self.window = EpisodeWindow(config.jc_window, num_costs)
+        n, k = num_envs, num_costs
+        #: (field, shape) of every field ``record()`` validates.
+        self._transition_fields = (
+            ("obs", (n, obs_dim)),
+            ("next_obs", (n, obs_dim)),
+            ("action", (n, act_dim)),
+            ("logp", (n,)),
+            ("reward", (n,)),
+            ("cost", (n, k)),
+            ("terminated", (n,)),
+            ("truncated", (n,)),
+        )
         self.epoch_episodes: list[Episode] = []
         self.epoch = 0
         self.env_steps = 0
@@ -247,28 +266,19 @@ class OnPolicyCore:
     # ---------------------------------------------------------------- acting and recording
     def record(self, step: Transition) -> list[Episode]:
         """Store one vector step (validated: shapes and finiteness), return finished episodes."""
-        n, k = self.num_envs, self.num_costs
-        expected = {
-            "obs": (n, self.obs_dim),
-            "next_obs": (n, self.obs_dim),
-            "action": (n, self.act_dim),
-            "logp": (n,),
-            "reward": (n,),
-            "cost": (n, k),
-            "terminated": (n,),
-            "truncated": (n,),
-        }
-        for name, shape in expected.items():
-            value = np.asarray(getattr(step, name))
+        for name, shape in self._transition_fields:
+            value = getattr(step, name)
+            if not isinstance(value, np.ndarray):
+                value = np.asarray(value)
             if value.shape != shape:
                 raise ValueError(f"transition field {name!r} has shape {value.shape}, not {shape}")
-            if value.dtype != bool and not np.all(np.isfinite(value)):
+            if value.dtype != bool and not np.isfinite(value).all():
                 raise ValueError(f"transition field {name!r} has non-finite values")
         finished = self.buffer.add(step)
         for episode in finished:
             self.window.add(episode)
         self.epoch_episodes.extend(finished)
-        self.env_steps += n
+        self.env_steps += self.num_envs
         return finished
 
     @property
@@ -368,8 +378,7 @@ class OnPolicyCore:
         minibatches, passes, kl, stopped = 0, 0, 0.0, False
         for pass_index in range(cfg.update_iters):
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
-            for start in range(0, size, bs):
-                mb = shuffled.select(slice(start, start + bs))
+            for mb in shuffled.minibatches(bs):
                 mse_rows.append(self._critic_step(mb))
                 if train_actor:
                     row, keys = self._actor_step(mb, actor_loss)

@@ -112,6 +112,7 @@ class RolloutBuffer:
         self._ep_cost = np.zeros((self.num_envs, self.num_costs))
         self._ep_disc_cost = np.zeros((self.num_envs, self.num_costs))
         self._ep_len = np.zeros(self.num_envs, np.int64)
+        self._ep_discount = np.ones((self.num_envs, 1))  # cost_gamma ** (episode step)
 
     @property
     def full(self) -> bool:
@@ -132,13 +133,16 @@ class RolloutBuffer:
         self.truncated[t] = step.truncated
         self.ptr += 1
 
-        discount = self.cost_gamma ** self._ep_len[:, None]
         self._ep_ret += step.reward
         self._ep_cost += step.cost
-        self._ep_disc_cost += discount * step.cost
+        self._ep_disc_cost += self._ep_discount * step.cost
+        self._ep_discount *= self.cost_gamma
         self._ep_len += 1
+        done = step.terminated | step.truncated
+        if not done.any():
+            return []
         finished = []
-        for i in np.flatnonzero(step.terminated | step.truncated):
+        for i in np.flatnonzero(done):
             finished.append(
                 Episode(
                     ret=float(self._ep_ret[i]),
@@ -150,5 +154,6 @@ class RolloutBuffer:
             self._ep_ret[i] = 0.0
             self._ep_cost[i] = 0.0
             self._ep_disc_cost[i] = 0.0
+            self._ep_discount[i] = 1.0
             self._ep_len[i] = 0
         return finished

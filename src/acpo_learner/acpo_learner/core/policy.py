@@ -45,6 +45,8 @@ class Policy:
         self.generator = torch.Generator().manual_seed(seed)
         self._numpy_key: tuple | None = None
         self._numpy_cache: tuple = ()
+        self._params_of: GaussianActor | None = None
+        self._params: tuple[torch.Tensor, ...] = ()
 
     def reseed(self, seed: int) -> None:
         """Restart the action-sampling stream (see :func:`sampling_seed`)."""
@@ -70,9 +72,10 @@ class Policy:
         a few numpy calls cost a fraction of the ~20 torch operator dispatches. The noise still
         comes from :attr:`generator`.
         """
-        weights, biases, log_std, obs_mean, obs_inv_std = self._numpy_weights()
+        weights, biases, std, logp_const, obs_mean, obs_inv_std = self._numpy_weights()
         x = (np.asarray(obs, np.float32) - obs_mean) * obs_inv_std
-        np.clip(x, -self.obs_clip, self.obs_clip, out=x)
+        np.minimum(x, self.obs_clip, out=x)  # (ufuncs: np.clip's wrapper costs more here)
+        np.maximum(x, -self.obs_clip, out=x)
         last = len(weights) - 1
         for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
             x = x @ w
@@ -81,12 +84,13 @@ class Policy:
                 np.tanh(x, out=x)
         mean = x
         if deterministic:
-            action = mean
-        else:
-            noise = torch.randn(mean.shape, generator=self.generator).numpy()
-            action = mean + noise * np.exp(log_std)
-        z = (action - mean) * np.exp(-log_std)
-        logp = -(0.5 * z * z + log_std + np.float32(0.5 * LOG_2PI)).sum(-1)
+            return mean, np.full(mean.shape[0], -logp_const, np.float32)
+        # a = mean + std * z with z ~ N(0, I): log N(a; mean, std) = -(|z|^2 / 2 + logp_const)
+        z = torch.randn(mean.shape, generator=self.generator).numpy()
+        action = mean + z * std
+        logp = np.einsum("ij,ij->i", z, z)
+        logp *= np.float32(-0.5)
+        logp -= logp_const
         return action, logp
 
     def invalidate(self) -> None:
@@ -95,22 +99,33 @@ class Policy:
         self._numpy_key = None
 
     def _numpy_weights(self) -> tuple:
-        net = self.actor.mean_net
-        params = (*net.weights, *net.biases, self.actor.log_std)
-        key = tuple((id(p), p._version) for p in params)
+        params = self._acting_params()
+        key = tuple(p._version for p in params)
         if key != self._numpy_key:
             with torch.no_grad():
                 copy = [p.detach().numpy().copy() for p in params]
-            k = len(net.weights)
+            k = len(self.actor.mean_net.weights)
+            log_std = copy[-1]
             self._numpy_cache = (
                 copy[:k],
                 copy[k : 2 * k],
-                copy[-1],
+                np.exp(log_std),
+                np.float32(log_std.sum() + 0.5 * LOG_2PI * log_std.size),
                 self.obs_mean.numpy().copy(),
                 self.obs_inv_std.numpy().copy(),
             )
             self._numpy_key = key
         return self._numpy_cache
+
+    def _acting_params(self) -> tuple[torch.Tensor, ...]:
+        """The actor's weights, biases and log-std, looked up once per actor object (indexing
+        a ``ParameterList`` costs microseconds, and this runs on every vector step)."""
+        if self._params_of is not self.actor:
+            net = self.actor.mean_net
+            self._params = (*net.weights, *net.biases, self.actor.log_std)
+            self._params_of = self.actor
+            self._numpy_key = None
+        return self._params
 
     def export(self) -> dict[str, torch.Tensor]:
         """Actor weights and normalizer statistics as a flat dict of tensors."""
