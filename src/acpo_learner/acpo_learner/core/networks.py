@@ -50,14 +50,18 @@ class DenseMLP(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(fan_in, fan_out)))
             self.biases.append(nn.Parameter(torch.empty(fan_out)))
             _uniform_init(self.weights[-1], self.biases[-1], fan_in)
+        # Plain tuples for the training fast path (forward_saving / backward_into): iterating a
+        # ParameterList costs microseconds per element, per minibatch. forward() reads the
+        # registered parameters, so torch.func.functional_call can substitute them.
+        self.layer_params = (tuple(self.weights), tuple(self.biases))
 
     def forward_saving(self, x: torch.Tensor) -> list[torch.Tensor]:
         """:func:`mlp_forward_saving` of this MLP: ``[x, h_1, ..., y]``, no autograd."""
-        return mlp_forward_saving(self.weights, self.biases, x)
+        return mlp_forward_saving(*self.layer_params, x)
 
     def backward_into(self, outputs: Sequence[torch.Tensor], grad_y: torch.Tensor) -> None:
         """Write this MLP's parameter gradients for ``dL/dy = grad_y`` (overwriting)."""
-        mlp_backward_into(self.weights, self.biases, outputs, grad_y)
+        mlp_backward_into(*self.layer_params, outputs, grad_y)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1
@@ -170,15 +174,19 @@ class StackedCritics(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(heads, fan_in, fan_out)))
             self.biases.append(nn.Parameter(torch.empty(heads, 1, fan_out)))
             _uniform_init(self.weights[-1], self.biases[-1], fan_in)
+        # Plain tuples for the training fast path (forward_saving / backward_into): iterating a
+        # ParameterList costs microseconds per element, per minibatch. forward() reads the
+        # registered parameters, so torch.func.functional_call can substitute them.
+        self.layer_params = (tuple(self.weights), tuple(self.biases))
 
     def forward_saving(self, obs: torch.Tensor) -> list[torch.Tensor]:
         """:func:`mlp_forward_saving` of all heads: ``[x, h_1, ..., v]``, ``v`` ``(H, B, 1)``."""
         x = obs.unsqueeze(0).expand(self.heads, *obs.shape)
-        return mlp_forward_saving(self.weights, self.biases, x)
+        return mlp_forward_saving(*self.layer_params, x)
 
     def backward_into(self, outputs: Sequence[torch.Tensor], grad_v: torch.Tensor) -> None:
         """Write every head's parameter gradients for ``dL/dv = grad_v (H, B, 1)``."""
-        mlp_backward_into(self.weights, self.biases, outputs, grad_v)
+        mlp_backward_into(*self.layer_params, outputs, grad_v)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs.unsqueeze(0).expand(self.heads, *obs.shape)
