@@ -146,10 +146,16 @@ def gaussian_log_prob_from_z(z: torch.Tensor, log_std: torch.Tensor) -> torch.Te
 def gaussian_kl(
     mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
 ) -> torch.Tensor:
-    """``KL(p || q)`` of diagonal Gaussians, summed over action dims: ``(B, A) -> (B,)``."""
-    var_ratio = torch.exp(2.0 * (log_std_p - log_std_q))
-    mean_term = (mean_p - mean_q).square() * torch.exp(-2.0 * log_std_q)
-    return 0.5 * (var_ratio + mean_term - 1.0 - 2.0 * (log_std_p - log_std_q)).sum(-1)
+    """``KL(p || q)`` of diagonal Gaussians, summed over action dims: ``(B, A) -> (B,)``.
+
+    ``0.5 Σ_j [σ_p²/σ_q² − 1 − 2 log(σ_p/σ_q) + (μ_p − μ_q)²/σ_q²]``. The σ-only part is summed
+    at the log-stds' own shape: once, not once per state, for state-independent ``(A,)`` log-stds.
+    """
+    two_log_ratio = 2.0 * (log_std_p - log_std_q)
+    sigma_part = (torch.exp(two_log_ratio) - two_log_ratio).sum(-1) - mean_p.shape[-1]
+    diff = mean_p - mean_q
+    mean_part = (diff * diff * torch.exp(-2.0 * log_std_q)).sum(-1)
+    return 0.5 * (mean_part + sigma_part)
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
