@@ -1,13 +1,75 @@
-"""The ``main()`` of every node of the stack: init, build, spin, shut down in try/finally."""
+"""The ``main()`` of every node of the stack: init, build, spin, shut down in try/finally.
+
+Ctrl-C and SIGTERM are handled as a flag that the spin loop polls (:class:`StopOnSignal`), not
+as an exception: rclpy's default handling raises ``KeyboardInterrupt`` wherever the main thread
+happens to be, and inside rclpy's C++ calls (taking a message, for one) pybind11 turns it into
+a ``RuntimeError`` ("Unable to convert call argument"), so the process died with a traceback
+instead of closing its node (seen in ``tests/ros/test_processes.py``). A second signal during
+the shutdown that follows gets the default behaviour again.
+"""
 
 from __future__ import annotations
 
+import signal
 import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+
+
+class StopOnSignal:
+    """While entered, SIGINT and SIGTERM set :attr:`requested` (and wake ``executor``)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, executor: Executor | None = None) -> None:
+        self.requested = False
+        self.executor = executor
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopOnSignal:
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.requested = True
+        if self.executor is not None:
+            self.executor.wake()
+
+
+def spin_until(
+    executor: Executor,
+    done: Future | None = None,
+    stop: StopOnSignal | None = None,
+    timeout_sec: float | None = None,
+    poll_sec: float = 0.2,
+) -> bool:
+    """Spin until ``done`` completes (returns True), ``stop.requested`` is set or
+    ``timeout_sec`` passes (returns False)."""
+    deadline = None if timeout_sec is None else time.monotonic() + timeout_sec
+    if done is not None:
+        done.add_done_callback(lambda _: executor.wake())
+    while not (stop is not None and stop.requested):
+        if done is not None and done.done():
+            return True
+        wait = poll_sec
+        if deadline is not None:
+            wait = min(wait, deadline - time.monotonic())
+            if wait <= 0:
+                break
+        executor.spin_once(timeout_sec=wait)
+    return done is not None and done.done()
 
 
 def run_node(
@@ -15,22 +77,23 @@ def run_node(
     configured: Callable[[Any], bool] = lambda node: True,
     args: list[str] | None = None,
 ) -> int:
-    """Build the node, spin it until Ctrl-C (or until its ``done`` future completes, if it
-    has one), then ``close()`` it (if it can) and shut down. Returns 1 without spinning when
-    ``configured(node)`` is False (an autostart whose configure failed: the log says why)."""
-    rclpy.init(args=args if args is not None else sys.argv)
+    """Build the node, spin it until Ctrl-C/SIGTERM (or until its ``done`` future completes,
+    if it has one), then ``close()`` it (if it can) and shut down. Returns 1 without spinning
+    when ``configured(node)`` is False (an autostart whose configure failed: the log says
+    why)."""
+    rclpy.init(
+        args=args if args is not None else sys.argv,
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
     node = make_node()
     executor = SingleThreadedExecutor()
     try:
         if not configured(node):
             return 1
         executor.add_node(node)
-        done = getattr(node, "done", None)
-        if done is None:
-            executor.spin()
-        else:
-            executor.spin_until_future_complete(done)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        with StopOnSignal(executor) as stop:
+            spin_until(executor, getattr(node, "done", None), stop)
+    except ExternalShutdownException:
         pass
     finally:
         if hasattr(node, "close"):

@@ -26,6 +26,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 from acpo_learner import config as config_lib
 from acpo_learner.algos import OnPolicyConfig
@@ -33,6 +34,7 @@ from acpo_learner.nodes.learner_node import NOT_LEARNER, LearnerNode
 from acpo_learner.nodes.policy_executor import PolicyExecutor
 from acpo_learner.runner import RunConfig
 from acpo_msgs_py import DEFAULT_NAMESPACE
+from acpo_msgs_py.run import StopOnSignal, spin_until
 from safe_sim_bridge.sim_node import SimNode
 
 
@@ -76,11 +78,14 @@ def run_stack(
     context: Context | None = None,
     timeout_sec: float | None = None,
     executor_class: type = SingleThreadedExecutor,
+    stop: StopOnSignal | None = None,
 ) -> list[dict[str, Any]]:
     """Train through the composed graph; return the learner's per-epoch records.
 
     ``context`` must be initialised by the caller (tests use one per run); without it the
     default context is used. Raises ``TimeoutError`` if training does not finish in time.
+    ``stop`` (entered by the caller) ends training early on Ctrl-C/SIGTERM; the learner then
+    checkpoints the last completed epoch and the records so far are returned.
     """
     overrides = node_parameters(run, algo_config)
     kwargs = {"namespace": namespace, "context": context}
@@ -98,8 +103,10 @@ def run_stack(
     try:
         if learner.session is None or sim.sim is None:
             raise ConfigureError("a node failed to configure (the reason is in its log)")
-        executor.spin_until_future_complete(learner.done, timeout_sec=timeout_sec)
-        if not learner.done.done():
+        if stop is not None:
+            stop.executor = executor
+        finished = spin_until(executor, learner.done, stop, timeout_sec)
+        if not finished and not (stop is not None and stop.requested):
             raise TimeoutError(f"training did not finish within {timeout_sec} s")
         return learner.records
     finally:
@@ -123,21 +130,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"acpo-stack: error: {error}", file=sys.stderr)
         return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopOnSignal()
     try:
-        records = run_stack(run, algo_config, known.namespace)
+        with stop:
+            records = run_stack(run, algo_config, known.namespace, stop=stop)
     except ConfigureError as error:
         print(f"acpo-stack: error: {error}", file=sys.stderr)
         return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
+        stop.requested = True
+    finally:
+        rclpy.try_shutdown()
+    if stop.requested:
         print(
             "\nacpo-stack: interrupted; the last completed epoch is checkpointed in "
             f"{run.run_dir}/checkpoints (continue with --resume true)",
             file=sys.stderr,
         )
         return 130
-    finally:
-        rclpy.try_shutdown()
     if records:
         train_cli.print_summary(records[-1], run.run_dir)
     return 0
