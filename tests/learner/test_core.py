@@ -261,3 +261,23 @@ def test_flat_per_head_clipping_matches_the_critics_own():
         torch.testing.assert_close(p.grad, c, rtol=1e-5, atol=1e-6)
     for p, r in zip(core.critics.parameters(), reference, strict=True):
         assert torch.equal(p, r)  # clipping touches gradients only
+
+
+def test_updates_flush_denormals_and_restore_the_mode_afterwards():
+    from acpo_learner.algos.base import Algorithm, OnPolicyConfig
+
+    def denormal_product() -> float:
+        return float(torch.tensor([1e-30], dtype=torch.float32) * 1e-10)  # 1e-40 < tiny
+
+    class Probe(Algorithm):
+        name = "probe"
+
+        def _update(self):
+            return {"product": denormal_product()}
+
+    probe = Probe(OnPolicyConfig(steps_per_epoch=8), 3, 2, 2)
+    if not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush denormals")
+    assert denormal_product() != 0.0
+    assert probe.update()["product"] == 0.0  # flushed during the update
+    assert denormal_product() != 0.0  # and the rollout's mode is back

@@ -658,8 +658,21 @@ class Algorithm:
         return self.core.record(step)
 
     def update(self) -> dict[str, float]:
-        start = time.perf_counter()
-        stats = self._update()
+        """One epoch's update (the rollout must be complete), returns its statistics.
+
+        Denormal floats are flushed to zero while it runs, on the calling thread (the learner
+        node updates on its own thread). Without it, an update whose tensors drift into the
+        denormal range (below ~1e-38: the critic's moments and gradients once the cost
+        critic has fitted all-zero cost targets) ran 2.4x slower on this CPU
+        (bench/RESULTS.md). The mode is switched off again afterwards, so the rollout (MuJoCo,
+        numpy) computes the same numbers whichever thread or process it runs in.
+        """
+        torch.set_flush_denormal(True)
+        try:
+            start = time.perf_counter()
+            stats = self._update()
+        finally:
+            torch.set_flush_denormal(False)
         stats["time/update"] = time.perf_counter() - start
         return stats
 
