@@ -213,3 +213,46 @@ def test_critic_moments_saved_in_the_old_layout_are_reordered_on_load():
             torch.testing.assert_close(
                 getattr(fresh.critic_optimizer, name)[0], saved[name][0], rtol=0, atol=0
             )
+
+
+def test_focops_loss_gradient_matches_autograd_through_gaussian_kl():
+    from acpo_learner.core.networks import gaussian_kl
+
+    torch.manual_seed(5)
+    b, a, eta, temperature = 40, 3, 0.05, 1.5
+    mean_old = torch.randn(b, a, dtype=torch.float64)
+    log_std_old = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    mean0 = mean_old + 0.3 * torch.randn(b, a, dtype=torch.float64)
+    log_std0 = log_std_old + 0.05
+    ratio0 = 1.0 + 0.2 * torch.randn(b, dtype=torch.float64)
+    adv_c = torch.randn(b, 1, dtype=torch.float64)
+    mb = Batch(
+        obs=torch.zeros(b, 1, dtype=torch.float64),
+        act=torch.zeros(b, a, dtype=torch.float64),
+        logp_old=torch.zeros(b, dtype=torch.float64),
+        adv_r=torch.randn(b, dtype=torch.float64),
+        adv_c=adv_c,
+        target_v=torch.zeros(b, 2, dtype=torch.float64),
+        mean_old=mean_old,
+        log_std_old=log_std_old,
+    )
+    nu = torch.tensor([0.4], dtype=torch.float64)
+
+    leaves = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
+    pe = PolicyEval(None, leaves[0], leaves[1], leaves[2])
+    ours, stats = focops_actor_loss(mb, pe, nu, temperature, eta, adv_norm=True)
+    g_ours = torch.autograd.grad(ours, leaves)
+
+    ref = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
+    kl = gaussian_kl(ref[1], ref[2], mean_old, log_std_old)
+    keep = (kl.detach() <= eta).double()
+    adv = (mb.adv_r - (adv_c * nu).sum(-1)) / (1.0 + nu.sum())
+    theirs = ((kl - ref[0] * adv / temperature) * keep).mean()
+    g_theirs = torch.autograd.grad(theirs, ref)
+
+    assert 0 < float(keep.mean()) < 1  # both masked and kept samples
+    torch.testing.assert_close(ours, theirs)
+    assert float(stats["focops/masked_fraction"]) == pytest.approx(1 - float(keep.mean()))
+    assert float(stats["focops/kl_new_old"]) == pytest.approx(float(kl.mean()))
+    for g_a, g_b in zip(g_ours, g_theirs, strict=True):
+        torch.testing.assert_close(g_a, g_b)

@@ -33,7 +33,6 @@ import torch
 from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
 from acpo_learner.config import option
-from acpo_learner.core.networks import gaussian_kl
 
 
 @dataclass(frozen=True)
@@ -60,6 +59,43 @@ class FOCOPSConfig(OnPolicyConfig):
             raise ValueError(f"nu_init={self.nu_init} exceeds nu_max={self.nu_max}")
 
 
+class _FocopsLoss(torch.autograd.Function):
+    """``1/|B| Σ_t (k_t − r_t Â^F_t / λ_T) · 1[k_t ≤ η]`` and its gradient, written out.
+
+    With k_t = KL(π_θ || π_old) of diagonal Gaussians (``gaussian_kl``) and m_t the mask:
+    d/dr_t = −m_t Â^F_t / (λ_T |B|), d/dμ_t = m_t (μ_t − μ_old,t) / (σ_old² |B|) and
+    d/dlog σ = Σ_t m_t (σ²/σ_old² − 1) / |B|. One autograd node instead of about thirty operator
+    calls forward and back on every minibatch; a test compares it with autograd through
+    ``gaussian_kl``. Returns ``(loss, k, mask)``; only ``loss`` is differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta):
+        if ctx.needs_input_grad[3] or ctx.needs_input_grad[4]:
+            raise ValueError("the FOCOPS loss needs a detached pi_old")
+        diff = mean - mean_old
+        inv_var_old = torch.exp(-2.0 * log_std_old)
+        two_log_ratio = 2.0 * (log_std - log_std_old)
+        var_ratio = torch.exp(two_log_ratio)
+        sigma_part = (var_ratio - two_log_ratio).sum(-1) - mean.shape[-1]
+        kl = 0.5 * ((diff * diff * inv_var_old).sum(-1) + sigma_part)
+        keep = (kl <= eta).to(ratio.dtype)
+        loss = ((kl - ratio * adv_over_t) * keep).mean()
+        ctx.save_for_backward(keep, diff, inv_var_old, var_ratio, adv_over_t)
+        ctx.log_std_shape = log_std.shape
+        ctx.mark_non_differentiable(kl, keep)
+        return loss, kl, keep
+
+    @staticmethod
+    def backward(ctx, grad, _grad_kl, _grad_keep):
+        keep, diff, inv_var_old, var_ratio, adv_over_t = ctx.saved_tensors
+        w = keep * (grad / keep.shape[0])
+        g_ratio = -w * adv_over_t
+        g_mean = w.unsqueeze(-1) * diff * inv_var_old
+        g_log_std = (w.unsqueeze(-1) * (var_ratio - 1.0)).sum_to_size(ctx.log_std_shape)
+        return g_ratio, g_mean, g_log_std, None, None, None, None
+
+
 def focops_actor_loss(
     mb: Batch, pe: PolicyEval, nu: torch.Tensor, temperature: float, eta: float, adv_norm: bool
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -68,12 +104,12 @@ def focops_actor_loss(
         adv = combined_advantage(mb.adv_r, mb.adv_c, nu)
     else:
         adv = mb.adv_r - mb.adv_c @ nu
-    kl_new_old = gaussian_kl(pe.mean, pe.log_std, mb.mean_old, mb.log_std_old)  # (B,)
-    keep = (kl_new_old.detach() <= eta).to(adv.dtype)
-    loss = ((kl_new_old - pe.ratio * adv / temperature) * keep).mean()
+    loss, kl_new_old, keep = _FocopsLoss.apply(
+        pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, adv / temperature, eta
+    )
     return loss, {
         "focops/masked_fraction": 1.0 - keep.mean(),
-        "focops/kl_new_old": kl_new_old.detach().mean(),
+        "focops/kl_new_old": kl_new_old.mean(),
     }
 
 
