@@ -119,3 +119,16 @@ def test_eval_records_rendered_frames(tmp_path):
         for frame in frames:
             writer.append_data(frame)
     assert gif.read_bytes()[:6] == b"GIF89a"
+
+
+def test_plot_labels_name_the_settings_in_which_runs_of_one_algorithm_differ():
+    def key(algo, **config):
+        base = {"rho": 0.01, "lambda_lr": 0.0002, "total_steps": 1000, "clip": 0.2}
+        items = {**base, **config} if algo == "acpo" else {"clip": 0.2}
+        return (algo, "T", tuple(sorted((k, json.dumps(v)) for k, v in items.items())))
+
+    keys = [key("acpo"), key("acpo", rho=0.1, lambda_lr=0.01), key("ppo_lag")]
+    labels = plot.group_labels(keys)
+    assert labels[keys[0]] == "acpo lambda_lr=0.0002 rho=0.01"
+    assert labels[keys[1]] == "acpo lambda_lr=0.01 rho=0.1"
+    assert labels[keys[2]] == "ppo_lag"  # one configuration: the name alone

@@ -1,8 +1,11 @@
 """``acpo-plot RUN_DIR...``: reward and cost learning curves as PNG.
 
-Runs are grouped by (algorithm, task) read from each run's ``run.json``; each group is drawn
-as the mean over its runs (seeds) with a shaded ± one standard deviation band, against env
-steps. The cost panel draws the cost limit. Writes ``--out`` (default ``curves.png``).
+Runs are grouped by (algorithm, task, algorithm config) read from each run's ``run.json``, so
+seeds of one configuration form one group; each group is drawn as the mean over its runs with
+a shaded ± one standard deviation band, against env steps. When one algorithm appears with
+several configurations, each label names the settings in which they differ (e.g.
+``acpo rho=0.1 lambda_lr=0.01``). The cost panel draws the cost limit. Writes ``--out``
+(default ``curves.png``).
 """
 
 from __future__ import annotations
@@ -17,11 +20,11 @@ import numpy as np
 
 from acpo_learner.runner import read_metrics
 
+GroupKey = tuple[str, str, tuple[tuple[str, str], ...]]  # (algorithm, task, config items)
+
 
 def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
-    groups: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = defaultdict(
-        list
-    )
+    groups: dict[GroupKey, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = defaultdict(list)
     limits: dict[str, float] = {}
     for run_dir in run_dirs:
         meta_path = Path(run_dir) / "run.json"
@@ -35,9 +38,28 @@ def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
         ret = np.array([r[metric_return] for r in records])
         cost = np.array([r.get(metric_cost, r.get(metric_cost + "/0", np.nan)) for r in records])
         task = meta["run"]["task"]
-        groups[(meta["algorithm"], task)].append((steps, ret, cost))
-        limits[task] = float(meta["algorithm_config"]["cost_limit"][0])
+        config = meta["algorithm_config"]
+        items = tuple(sorted((k, json.dumps(v)) for k, v in config.items()))
+        groups[(meta["algorithm"], task, items)].append((steps, ret, cost))
+        limits[task] = float(config["cost_limit"][0])
     return groups, limits
+
+
+def group_labels(keys: list[GroupKey]) -> dict[GroupKey, str]:
+    """The algorithm's name, plus ``field=value`` for every config field in which groups of
+    the same algorithm (on any task) differ."""
+    labels = {}
+    for key in keys:
+        algo, _, items = key
+        siblings = [dict(k[2]) for k in keys if k[0] == algo]
+        own = dict(items)
+        differing = [
+            f for f in own if len({s.get(f) for s in siblings}) > 1 and f != "total_steps"
+        ]
+        if len({s.get("total_steps") for s in siblings}) > 1:
+            differing.append("total_steps")
+        labels[key] = " ".join([algo, *(f"{f}={json.loads(own[f])}" for f in differing)])
+    return labels
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,19 +82,20 @@ def main(argv: list[str] | None = None) -> int:
     if not groups:
         print("acpo-plot: no metrics found in the given run directories", file=sys.stderr)
         return 1
-    tasks = sorted({task for _, task in groups})
+    tasks = sorted({task for _, task, _ in groups})
+    labels = group_labels(list(groups))
     fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.6 * len(tasks)), squeeze=False)
     for row, task in enumerate(tasks):
         ax_ret, ax_cost = axes[row]
-        for (algo, group_task), runs in sorted(groups.items()):
-            if group_task != task:
+        for key, runs in sorted(groups.items()):
+            if key[1] != task:
                 continue
             n = min(len(steps) for steps, _, _ in runs)
             steps = runs[0][0][:n]
             for ax, idx in ((ax_ret, 1), (ax_cost, 2)):
                 values = np.stack([run[idx][:n] for run in runs])
                 mean, std = values.mean(0), values.std(0)
-                (line,) = ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
+                (line,) = ax.plot(steps, mean, label=f"{labels[key]} ({len(runs)} seeds)")
                 ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax_cost.axhline(limits[task], color="k", linestyle="--", linewidth=1, label="cost limit")
         ax_ret.set_title(f"{task}: episode return")
