@@ -253,6 +253,6 @@ def test_focops_loss_gradient_matches_autograd_through_gaussian_kl():
     assert 0 < float(keep.mean()) < 1  # both masked and kept samples
     torch.testing.assert_close(ours, theirs)
     assert float(stats["focops/masked_fraction"]) == pytest.approx(1 - float(keep.mean()))
-    assert float(stats["focops/kl_new_old"]) == pytest.approx(float(kl.mean()))
+    assert float(stats["focops/kl_new_old"]) == pytest.approx(float(kl.detach().mean()))
     for g_a, g_b in zip(g_ours, g_theirs, strict=True):
         torch.testing.assert_close(g_a, g_b)
