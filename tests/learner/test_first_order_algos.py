@@ -329,3 +329,52 @@ def test_configs_validate_their_ranges():
         P3OConfig(p3o_cost_clip="max")
     # PPO has exactly the shared table (§8); the others only add fields (P3O changes a default).
     assert [f.name for f in fields(PPOConfig)] == [f.name for f in fields(OnPolicyConfig)]
+
+
+def test_per_epoch_combined_advantage_gives_the_per_minibatch_losses():
+    """The updates form Â^L (and FOCOPS's Â^F / λ_T) once per epoch and slice it; every
+    minibatch's loss and gradient equal the spec-form loss on the raw minibatch."""
+    from acpo_learner.algos.focops import focops_actor_loss, focops_advantage, focops_scaled_loss
+    from acpo_learner.algos.ppo_lag import clipped_advantage_loss, with_combined_advantage
+
+    rng = np.random.default_rng(7)
+    batch = _batch(rng.normal(size=12), rng.normal(size=(12, 2)))
+    batch = batch._replace(
+        mean_old=torch.tensor(rng.normal(size=(12, 1)) * 0.1),
+        log_std_old=torch.tensor([0.05], dtype=torch.float64),
+    )
+    lam = torch.tensor([0.3, 1.2], dtype=torch.float64)
+    epoch = with_combined_advantage(batch, lam)
+    nu = lam[:1]
+    focops_epoch = batch._replace(adv_c=batch.adv_c[:, :1])
+    scaled = focops_advantage(focops_epoch, nu, True) / 1.5
+    focops_epoch_scaled = focops_epoch._replace(adv_r=scaled)
+    for rows in (slice(0, 5), slice(5, 12)):
+        logp = torch.tensor(rng.normal(scale=0.2, size=7)[: rows.stop - rows.start])
+        mean = torch.zeros(rows.stop - rows.start, 1, dtype=torch.float64)
+        log_std = torch.zeros(1, dtype=torch.float64)
+
+        inputs = (logp, mean, log_std)
+
+        def grads(loss_fn, mb, inputs=inputs):
+            leaves = [t.clone().requires_grad_() for t in inputs]
+            pe = PolicyEval(leaves[0], torch.exp(leaves[0]), leaves[1], leaves[2])
+            loss, _ = loss_fn(mb, pe)
+            return loss.detach(), torch.autograd.grad(loss, leaves, allow_unused=True)
+
+        spec = grads(lambda mb, pe: lagrangian_actor_loss(mb, pe, CLIP, lam), batch.select(rows))
+        ours = grads(lambda mb, pe: clipped_advantage_loss(pe, mb.adv_r, CLIP), epoch.select(rows))
+        torch.testing.assert_close(ours[0], spec[0])
+        torch.testing.assert_close(ours[1][0], spec[1][0])
+
+        spec = grads(
+            lambda mb, pe: focops_actor_loss(mb, pe, nu, 1.5, 0.02, True),
+            focops_epoch.select(rows),
+        )
+        ours = grads(
+            lambda mb, pe: focops_scaled_loss(mb, pe, mb.adv_r, 0.02),
+            focops_epoch_scaled.select(rows),
+        )
+        torch.testing.assert_close(ours[0], spec[0])
+        for g_ours, g_spec in zip(ours[1], spec[1], strict=True):
+            torch.testing.assert_close(g_ours, g_spec)

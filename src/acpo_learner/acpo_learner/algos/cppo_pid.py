@@ -21,7 +21,7 @@ import torch
 
 from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval, suffix
 from acpo_learner.algos.lagrange import PIDLagrange
-from acpo_learner.algos.ppo_lag import lagrangian_actor_loss
+from acpo_learner.algos.ppo_lag import clipped_advantage_loss, with_combined_advantage
 from acpo_learner.config import option
 
 
@@ -80,9 +80,9 @@ class CPPOPID(Algorithm):
         batch, stats = core.prepare_batch()
 
         def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return lagrangian_actor_loss(mb, pe, cfg.clip, lam_t)
+            return clipped_advantage_loss(pe, mb.adv_r, cfg.clip)  # = lagrangian_actor_loss
 
-        stats.update(core.policy_loop(batch, loss))
+        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         error = ctx.jc - ctx.limits
         k = core.num_costs

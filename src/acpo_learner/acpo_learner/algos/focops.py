@@ -100,12 +100,22 @@ def focops_actor_loss(
     mb: Batch, pe: PolicyEval, nu: torch.Tensor, temperature: float, eta: float, adv_norm: bool
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Loss_FOCOPS on a minibatch (§6); ``nu (1,)`` is fixed during the loop."""
+    return focops_scaled_loss(mb, pe, focops_advantage(mb, nu, adv_norm) / temperature, eta)
+
+
+def focops_advantage(batch: Batch, nu: torch.Tensor, adv_norm: bool) -> torch.Tensor:
+    """Â^F = (Â − ν Â^c)/(1 + ν) (OmniSafe), or Â − ν Â^c without the normalisation."""
     if adv_norm:
-        adv = combined_advantage(mb.adv_r, mb.adv_c, nu)
-    else:
-        adv = mb.adv_r - mb.adv_c @ nu
+        return combined_advantage(batch.adv_r, batch.adv_c, nu)
+    return batch.adv_r - batch.adv_c @ nu
+
+
+def focops_scaled_loss(
+    mb: Batch, pe: PolicyEval, adv_over_t: torch.Tensor, eta: float
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Loss_FOCOPS given the minibatch's Â^F / λ_T (the update forms it once per epoch)."""
     loss, kl_new_old, keep = _FocopsLoss.apply(
-        pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, adv / temperature, eta
+        pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, adv_over_t, eta
     )
     return loss, {
         "focops/masked_fraction": 1.0 - keep.mean(),
@@ -136,12 +146,14 @@ class FOCOPS(Algorithm):
         nu_t = torch.as_tensor(nu, dtype=torch.float32)
         batch, stats = core.prepare_batch()  # snapshot of π_old
 
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return focops_actor_loss(
-                mb, pe, nu_t, cfg.focops_lam, cfg.focops_eta, cfg.focops_adv_norm
-            )
+        # ν is fixed during the loop: Â^F / λ_T is formed once and rides in the minibatches'
+        # reward-advantage slot (the same numbers focops_actor_loss forms per minibatch).
+        scaled = focops_advantage(batch, nu_t, cfg.focops_adv_norm) / cfg.focops_lam
 
-        stats.update(core.policy_loop(batch, loss))
+        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+            return focops_scaled_loss(mb, pe, mb.adv_r, cfg.focops_eta)
+
+        stats.update(core.policy_loop(batch._replace(adv_r=scaled), loss))
         stats["focops/nu"] = float(nu[0])
         stats["focops/nu_skipped"] = float(not ctx.jc_valid)
         stats.update(core.finish_epoch(ctx))

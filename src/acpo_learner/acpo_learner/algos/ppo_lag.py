@@ -51,9 +51,22 @@ def lagrangian_actor_loss(
 
     One PPO clip on Â^L (there is no separate cost clip); shared with CPPOPID (§4).
     """
-    adv = combined_advantage(mb.adv_r, mb.adv_c, lam)
+    return clipped_advantage_loss(pe, combined_advantage(mb.adv_r, mb.adv_c, lam), clip)
+
+
+def clipped_advantage_loss(
+    pe: PolicyEval, adv: torch.Tensor, clip: float
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """−S(θ; B) on a given per-sample advantage (the combined Â^L of the minibatch)."""
     surrogate = clipped_reward_surrogate(pe.ratio, adv, clip)
     return -surrogate, {"lagrange/surrogate": surrogate.detach()}
+
+
+def with_combined_advantage(batch: Batch, lam: torch.Tensor) -> Batch:
+    """The epoch's batch with Â^L in the reward-advantage slot, computed once: λ is fixed
+    during the policy loop (OmniSafe also forms it before splitting into minibatches), so the
+    loop's minibatches need only :func:`clipped_advantage_loss` on ``mb.adv_r``."""
+    return batch._replace(adv_r=combined_advantage(batch.adv_r, batch.adv_c, lam))
 
 
 class PPOLag(Algorithm):
@@ -79,9 +92,9 @@ class PPOLag(Algorithm):
         batch, stats = core.prepare_batch()
 
         def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return lagrangian_actor_loss(mb, pe, cfg.clip, lam_t)
+            return clipped_advantage_loss(pe, mb.adv_r, cfg.clip)  # = lagrangian_actor_loss
 
-        stats.update(core.policy_loop(batch, loss))
+        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         for i in range(core.num_costs):
             stats[f"lagrange/lambda{suffix(i, core.num_costs)}"] = float(lam[i])
