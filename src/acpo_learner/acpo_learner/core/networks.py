@@ -204,25 +204,6 @@ class StackedCritics(nn.Module):
         return x.squeeze(-1)
 
     @torch.no_grad()
-    def head_sq_norms(self) -> torch.Tensor:
-        """Per-head sum of squared parameters, shape ``(H,)`` (the critics' L2 term)."""
-        return torch.cat([p.reshape(self.heads, -1) for p in self.parameters()], 1).square().sum(1)
-
-    @torch.no_grad()
-    def add_l2_grad_(self, coef: float, head_mask: torch.Tensor) -> None:
-        """Add the gradient of ``coef * sum(param^2)`` of each head selected by ``head_mask``.
-
-        Same result as putting the L2 term into the loss, without ~20 extra autograd nodes per
-        minibatch; masked heads (an untrained cost critic) keep a zero gradient.
-        """
-        params = list(self.parameters())
-        grads = [p.grad for p in params]
-        scale = (2.0 * coef) * head_mask
-        torch._foreach_add_(
-            grads, torch._foreach_mul(params, [scale.view(-1, 1, 1)] * len(params))
-        )
-
-    @torch.no_grad()
     def clip_grad_norm_per_head(self, max_norm: float) -> torch.Tensor:
         """Clip each head's gradient to ``max_norm`` separately; return the pre-clip norms."""
         grads = [p.grad for p in self.parameters()]
