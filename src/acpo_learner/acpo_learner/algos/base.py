@@ -409,7 +409,6 @@ class OnPolicyCore:
         )
         return stats
 
-    @torch.no_grad()
     def _critic_step(self, mb: Batch) -> torch.Tensor:
         """One Adam step of every trained critic head on ``mb``; returns each head's MSE."""
         mse = self._critic_gradient(mb)

@@ -33,6 +33,7 @@ import torch
 from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
 from acpo_learner.config import option
+from acpo_learner.core.networks import gaussian_kl_terms
 
 
 @dataclass(frozen=True)
@@ -73,12 +74,7 @@ class _FocopsLoss(torch.autograd.Function):
     def forward(ctx, ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta):
         if ctx.needs_input_grad[3] or ctx.needs_input_grad[4]:
             raise ValueError("the FOCOPS loss needs a detached pi_old")
-        diff = mean - mean_old
-        inv_var_old = torch.exp(-2.0 * log_std_old)
-        two_log_ratio = 2.0 * (log_std - log_std_old)
-        var_ratio = torch.exp(two_log_ratio)
-        sigma_part = (var_ratio - two_log_ratio).sum(-1) - mean.shape[-1]
-        kl = 0.5 * ((diff * diff * inv_var_old).sum(-1) + sigma_part)
+        kl, diff, inv_var_old, var_ratio = gaussian_kl_terms(mean, log_std, mean_old, log_std_old)
         keep = (kl <= eta).to(ratio.dtype)
         loss = ((kl - ratio * adv_over_t) * keep).mean()
         ctx.save_for_backward(keep, diff, inv_var_old, var_ratio, adv_over_t)

@@ -53,11 +53,7 @@ def group_labels(keys: list[GroupKey]) -> dict[GroupKey, str]:
         algo, _, items = key
         siblings = [dict(k[2]) for k in keys if k[0] == algo]
         own = dict(items)
-        differing = [
-            f for f in own if len({s.get(f) for s in siblings}) > 1 and f != "total_steps"
-        ]
-        if len({s.get("total_steps") for s in siblings}) > 1:
-            differing.append("total_steps")
+        differing = [f for f in own if len({s.get(f) for s in siblings}) > 1]
         labels[key] = " ".join([algo, *(f"{f}={json.loads(own[f])}" for f in differing)])
     return labels
 

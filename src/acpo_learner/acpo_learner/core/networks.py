@@ -151,11 +151,20 @@ def gaussian_kl(
     ``0.5 Σ_j [σ_p²/σ_q² − 1 − 2 log(σ_p/σ_q) + (μ_p − μ_q)²/σ_q²]``. The σ-only part is summed
     at the log-stds' own shape: once, not once per state, for state-independent ``(A,)`` log-stds.
     """
+    return gaussian_kl_terms(mean_p, log_std_p, mean_q, log_std_q)[0]
+
+
+def gaussian_kl_terms(
+    mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`gaussian_kl` and the pieces its gradient in p is made of:
+    ``(kl, μ_p − μ_q, 1/σ_q², σ_p²/σ_q²)``."""
     two_log_ratio = 2.0 * (log_std_p - log_std_q)
-    sigma_part = (torch.exp(two_log_ratio) - two_log_ratio).sum(-1) - mean_p.shape[-1]
+    var_ratio = torch.exp(two_log_ratio)
+    sigma_part = (var_ratio - two_log_ratio).sum(-1) - mean_p.shape[-1]
     diff = mean_p - mean_q
-    mean_part = (diff * diff * torch.exp(-2.0 * log_std_q)).sum(-1)
-    return 0.5 * (mean_part + sigma_part)
+    inv_var_q = torch.exp(-2.0 * log_std_q)
+    return 0.5 * ((diff * diff * inv_var_q).sum(-1) + sigma_part), diff, inv_var_q, var_ratio
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
