@@ -265,15 +265,14 @@ class OnPolicyCore:
 
     # ---------------------------------------------------------------- acting and recording
     def record(self, step: Transition) -> list[Episode]:
-        """Store one vector step (validated: shapes and finiteness), return finished episodes."""
+        """Store one vector step (validated: shapes here, finiteness by the buffer), return
+        the finished episodes. A rejected step raises ``ValueError`` and stores nothing."""
         for name, shape in self._transition_fields:
             value = getattr(step, name)
-            if not isinstance(value, np.ndarray):
-                value = np.asarray(value)
-            if value.shape != shape:
-                raise ValueError(f"transition field {name!r} has shape {value.shape}, not {shape}")
-            if value.dtype != bool and not np.isfinite(value).all():
-                raise ValueError(f"transition field {name!r} has non-finite values")
+            if getattr(value, "shape", None) != shape and np.shape(value) != shape:
+                raise ValueError(
+                    f"transition field {name!r} has shape {np.shape(value)}, not {shape}"
+                )
         finished = self.buffer.add(step)
         for episode in finished:
             self.window.add(episode)
@@ -308,10 +307,9 @@ class OnPolicyCore:
         next_obs = self.policy.normalize(torch.from_numpy(buf.next_obs.reshape(t * n, -1)))
         values = self.critics(torch.cat([obs, next_obs])).T.double().numpy()  # (2TN, 1+K)
         v, v_next = values[: t * n].reshape(t, n, 1 + k), values[t * n :].reshape(t, n, 1 + k)
-        signals = np.concatenate([buf.reward[..., None], buf.cost], axis=-1)
         gammas = np.array([cfg.gamma] + [cfg.cost_gamma] * k)
         lams = np.array([cfg.gae_lambda] + [cfg.cost_gae_lambda] * k)
-        adv, targets = gae(signals, v, v_next, buf.terminated, buf.truncated, gammas, lams)
+        adv, targets = gae(buf.signals, v, v_next, buf.terminated, buf.truncated, gammas, lams)
         adv = adv.reshape(t * n, 1 + k)
         adv_r, adv_c = adv[:, 0], adv[:, 1:]
         stats = {
@@ -324,11 +322,11 @@ class OnPolicyCore:
             adv_r = (adv_r - adv_r.mean()) / (adv_r.std() + 1e-8)
         if cfg.center_cost_adv:
             adv_c = adv_c - adv_c.mean(axis=0)
-        act = torch.from_numpy(buf.action.reshape(t * n, -1))
+        act = torch.from_numpy(np.ascontiguousarray(buf.action.reshape(t * n, -1)))
         mean_old, log_std_old = self.actor(obs)
         logp_old = gaussian_log_prob(act, mean_old, log_std_old)
         # Acting and learning must use the same policy: a gap here means stale transitions.
-        logp_rollout = torch.from_numpy(buf.logp.reshape(-1))
+        logp_rollout = torch.from_numpy(buf.logp.reshape(-1).copy())
         stats["policy/behaviour_logp_gap"] = float((logp_old - logp_rollout).abs().max())
         batch = Batch(
             obs=obs,

@@ -81,6 +81,13 @@ class RolloutBuffer:
 
     Also follows every environment's running episode so that finished episodes (and only those,
     §1.2.3) are reported with raw undiscounted return/cost and the discounted cost.
+
+    A step's float fields live side by side in two row arrays: ``obs``, ``next_obs``,
+    ``action`` and ``logp`` in one float32 array, ``reward`` and ``cost`` in one float64 array
+    (``signals``, the order GAE takes them in), so that checking a step for non-finite values
+    is two calls, not six; the named fields are views into them. At ``N = 1`` the per-step
+    overhead of acting and recording is as large as the simulator step itself
+    (``bench/RESULTS.md``).
     """
 
     def __init__(
@@ -95,31 +102,35 @@ class RolloutBuffer:
         self.steps, self.num_envs, self.num_costs = steps, num_envs, num_costs
         self.cost_gamma = cost_gamma
         shape = (steps, num_envs)
-        self.obs = np.zeros((*shape, obs_dim), np.float32)
-        self.next_obs = np.zeros((*shape, obs_dim), np.float32)
-        self.action = np.zeros((*shape, act_dim), np.float32)
-        self.logp = np.zeros(shape, np.float32)
-        self.reward = np.zeros(shape, np.float64)
-        self.cost = np.zeros((*shape, num_costs), np.float64)
+        o, a = obs_dim, act_dim
+        self.rows = np.zeros((*shape, 2 * o + a + 1), np.float32)
+        self.obs = self.rows[..., :o]
+        self.next_obs = self.rows[..., o : 2 * o]
+        self.action = self.rows[..., 2 * o : 2 * o + a]
+        self.logp = self.rows[..., 2 * o + a]
+        self.signals = np.zeros((*shape, 1 + num_costs), np.float64)
+        self.reward = self.signals[..., 0]
+        self.cost = self.signals[..., 1:]
         self.terminated = np.zeros(shape, bool)
         self.truncated = np.zeros(shape, bool)
+        self._cost_discount = cost_gamma ** np.arange(steps)[:, None]
         self.clear()
 
     def clear(self) -> None:
         """Start a new epoch (episodes never span epochs: the envs are reset too)."""
         self.ptr = 0
-        self._ep_ret = np.zeros(self.num_envs)
-        self._ep_cost = np.zeros((self.num_envs, self.num_costs))
-        self._ep_disc_cost = np.zeros((self.num_envs, self.num_costs))
-        self._ep_len = np.zeros(self.num_envs, np.int64)
-        self._ep_discount = np.ones((self.num_envs, 1))  # cost_gamma ** (episode step)
+        self._ep_start = np.zeros(self.num_envs, np.int64)  # the row each episode began at
 
     @property
     def full(self) -> bool:
         return self.ptr == self.steps
 
     def add(self, step: Transition) -> list[Episode]:
-        """Store one vector step; return the episodes that finished with it."""
+        """Store one vector step; return the episodes that finished with it.
+
+        Raises ``ValueError`` (and stores nothing) if a float field is not finite, including
+        a value beyond float32's range in a field stored as float32.
+        """
         if self.full:
             raise RuntimeError("rollout buffer is full; call update() before adding more")
         t = self.ptr
@@ -129,31 +140,30 @@ class RolloutBuffer:
         self.logp[t] = step.logp
         self.reward[t] = step.reward
         self.cost[t] = step.cost
+        if not (np.isfinite(self.rows[t]).all() and np.isfinite(self.signals[t]).all()):
+            for name in ("obs", "next_obs", "action", "logp", "reward", "cost"):
+                if not np.isfinite(getattr(self, name)[t]).all():
+                    raise ValueError(f"transition field {name!r} has non-finite values")
         self.terminated[t] = step.terminated
         self.truncated[t] = step.truncated
         self.ptr += 1
-
-        self._ep_ret += step.reward
-        self._ep_cost += step.cost
-        self._ep_disc_cost += self._ep_discount * step.cost
-        self._ep_discount *= self.cost_gamma
-        self._ep_len += 1
-        done = step.terminated | step.truncated
+        done = self.terminated[t] | self.truncated[t]
         if not done.any():
             return []
         finished = []
         for i in np.flatnonzero(done):
+            start = int(self._ep_start[i])
+            reward = self.reward[start : t + 1, i]
+            cost = self.cost[start : t + 1, i]
             finished.append(
                 Episode(
-                    ret=float(self._ep_ret[i]),
-                    cost=tuple(float(c) for c in self._ep_cost[i]),
-                    discounted_cost=tuple(float(c) for c in self._ep_disc_cost[i]),
-                    length=int(self._ep_len[i]),
+                    ret=float(reward.sum()),
+                    cost=tuple(float(c) for c in cost.sum(axis=0)),
+                    discounted_cost=tuple(
+                        float(c) for c in (self._cost_discount[: t + 1 - start] * cost).sum(axis=0)
+                    ),
+                    length=t + 1 - start,
                 )
             )
-            self._ep_ret[i] = 0.0
-            self._ep_cost[i] = 0.0
-            self._ep_disc_cost[i] = 0.0
-            self._ep_discount[i] = 1.0
-            self._ep_len[i] = 0
+            self._ep_start[i] = t + 1
         return finished
