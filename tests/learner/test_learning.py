@@ -10,8 +10,9 @@ The defaults of the multiplier and penalty gains are tuned to Safety-Gymnasium's
 (1000-step episodes, limit 25, violations of tens to hundreds); this task's violations are a
 few units per 50-step episode, so each algorithm gets the few overrides that put its gains on
 this scale, listed in ``OVERRIDES`` with the reason. Small epochs (1000 steps, 10 passes of
-minibatch 100, actor LR 1e-3) keep each run within seconds. Runs are seeded and deterministic;
-the margins are stated where they are thin.
+minibatch 100, actor LR 1e-3) keep each run within seconds. Runs are seeded and deterministic
+(seed 0); every setting here passes at seeds 0-5 too, so a change of the sampling stream does
+not decide the outcome, and the margins are stated where they are thin.
 """
 
 from __future__ import annotations
@@ -33,8 +34,11 @@ OVERRIDES: dict[str, dict] = {
     # Proportional and integral gains x10 / x100 for violations of a few units; faster slack.
     "acpo": {"rho": 0.1, "lambda_lr": 0.02, "xi_lr": 0.2},
     "ppo": {},
-    # Adam moves lambda by about lambda_lr per epoch; lambda must reach ~1 within 40 epochs.
-    "ppo_lag": {"lambda_lr": 0.1},
+    # Adam moves lambda by about lambda_lr per epoch whatever the violation: lambda overshoots
+    # and oscillates with a period of ~40 epochs here (lambda_lr 0.1 passed at 1 of seeds 0-5,
+    # the cost 7-9 at epoch 40 and 15-20 at epoch 60). The plain gradient step (OmniSafe's
+    # alternative) is proportional to the violation and settles: 6 of 6 seeds pass.
+    "ppo_lag": {"lambda_optimizer": "sgd", "lambda_lr": 0.05},
     # The integral term builds lambda from violations of a few units, not tens.
     "cppo_pid": {"pid_ki": 0.03},
     # kappa=20 makes every penalised epoch pure cost descent; the paper's pessimistic clip
@@ -42,13 +46,18 @@ OVERRIDES: dict[str, dict] = {
     "p3o": {"kappa": 1.5, "p3o_cost_clip": "pessimistic_max"},
     # c is in episode units, the cost surrogate a per-step mean: scale by the horizon.
     "cpo": {"cpo_surrogate_scale": float(toy.HORIZON)},
-    # FOCOPS's KL term keeps moves tiny on this weak signal (lambda_T), and nu must move
-    # faster; cost margin is thin (12.2 against 12.5 at seed 0).
-    "focops": {"focops_lam": 0.25, "nu_lr": 0.05},
+    # FOCOPS's KL term keeps moves tiny on this weak signal (lambda_T); the KL also holds back
+    # the shrinking of sigma the optimum needs, hence 60 epochs (EPOCHS_OF). With Adam nu
+    # drifts like PPO-Lag's lambda (1 of seeds 0-5 passed); the original FOCOPS code's plain
+    # step passes 6 of 6 (return 31.7-34.6, cost 9.7-11.8).
+    "focops": {"focops_lam": 0.25, "focops_nu_optimizer": "sgd", "nu_lr": 0.02},
 }
+#: Epochs where an algorithm needs more than ``EPOCHS`` (reason in ``OVERRIDES``).
+EPOCHS_OF: dict[str, int] = {"focops": 60}
 
 
 def run_toy(tmp_path, algorithm: str) -> list[dict]:
+    epochs = EPOCHS_OF.get(algorithm, EPOCHS)
     run = RunConfig(
         task="SafetyToyBudget-v0",
         algorithm=algorithm,
@@ -57,10 +66,10 @@ def run_toy(tmp_path, algorithm: str) -> list[dict]:
         run_dir=str(tmp_path / algorithm),
         progress=False,
         tensorboard=False,
-        checkpoint_every=EPOCHS,
+        checkpoint_every=epochs,
     )
     config = get_algorithm(algorithm).config_class(
-        total_steps=1000 * EPOCHS,
+        total_steps=1000 * epochs,
         steps_per_epoch=1000,
         batch_size=100,
         update_iters=10,

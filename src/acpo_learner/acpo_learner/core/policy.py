@@ -15,6 +15,9 @@ import torch
 
 from acpo_learner.core.networks import LOG_2PI, GaussianActor
 
+#: Rows of standard-normal noise :meth:`Policy.act` draws at a time (rounded to a multiple of N).
+NOISE_BLOCK_ROWS = 256
+
 
 def sampling_seed(seed: int, epoch: int, stream: int = 0) -> int:
     """The seed of the action-sampling generator for ``epoch`` of a run seeded ``seed``.
@@ -43,6 +46,9 @@ class Policy:
         self.obs_mean = torch.zeros(obs_dim)
         self.obs_inv_std = torch.ones(obs_dim)
         self.generator = torch.Generator().manual_seed(seed)
+        self._noise = np.empty((0, act_dim), np.float32)  # drawn, not yet used: see act()
+        self._noise_half_sq = np.empty(0, np.float32)
+        self._noise_pos = 0
         self._numpy_key: tuple | None = None
         self._numpy_cache: tuple = ()
         self._params_of: GaussianActor | None = None
@@ -51,6 +57,7 @@ class Policy:
     def reseed(self, seed: int) -> None:
         """Restart the action-sampling stream (see :func:`sampling_seed`)."""
         self.generator.manual_seed(seed)
+        self._noise_pos = len(self._noise)  # the next act() draws a new block
 
     def set_normalizer(self, mean: np.ndarray, inv_std: np.ndarray) -> None:
         self.obs_mean = torch.as_tensor(mean, dtype=torch.float32).clone()
@@ -69,8 +76,13 @@ class Policy:
         float32 numpy on a copy of the weights (refreshed when a parameter's version changes,
         e.g. by ``load_state_dict``, and after :meth:`invalidate`, which the learner calls at
         the end of every update): for one vector step of a 64-64 actor,
-        a few numpy calls cost a fraction of the ~20 torch operator dispatches. The noise still
-        comes from :attr:`generator`.
+        a few numpy calls cost a fraction of the ~20 torch operator dispatches.
+
+        The noise comes from :attr:`generator` in blocks of about :data:`NOISE_BLOCK_ROWS`
+        rows (a multiple of ``N``), drawn when the previous block is used up or after
+        :meth:`reseed`: one draw per block instead of one per step. The stream depends only on
+        the seed and the sequence of batch sizes, so two policies reseeded alike and acting on
+        the same ``N`` (the offline runner and a ROS executor) draw the same noise.
         """
         weights, biases, std, logp_const, obs_mean, obs_inv_std = self._numpy_weights()
         x = (np.asarray(obs, np.float32) - obs_mean) * obs_inv_std
@@ -86,12 +98,20 @@ class Policy:
         if deterministic:
             return mean, np.full(mean.shape[0], -logp_const, np.float32)
         # a = mean + std * z with z ~ N(0, I): log N(a; mean, std) = -(|z|^2 / 2 + logp_const)
-        z = torch.randn(mean.shape, generator=self.generator).numpy()
-        action = mean + z * std
-        logp = np.einsum("ij,ij->i", z, z)
-        logp *= np.float32(-0.5)
-        logp -= logp_const
-        return action, logp
+        n, p = mean.shape[0], self._noise_pos
+        if p + n > len(self._noise):
+            self._draw_noise(n)
+            p = 0
+        self._noise_pos = p + n
+        action = self._noise[p : p + n] * std
+        action += mean
+        return action, self._noise_half_sq[p : p + n] - logp_const
+
+    def _draw_noise(self, n: int) -> None:
+        rows = n * max(1, NOISE_BLOCK_ROWS // n)
+        z = torch.randn((rows, self.act_dim), generator=self.generator).numpy()
+        self._noise = z
+        self._noise_half_sq = np.einsum("ij,ij->i", z, z) * np.float32(-0.5)
 
     def invalidate(self) -> None:
         """Weights changed in a way their version counters do not show (flat-buffer updates):
