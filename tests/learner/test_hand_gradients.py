@@ -19,7 +19,12 @@ from acpo_learner.algos.base import (
     clipped_reward_surrogate,
     pessimistic_cost_surrogate,
 )
-from acpo_learner.algos.focops import FOCOPSConfig, focops_actor_loss
+from acpo_learner.algos.focops import (
+    FOCOPSConfig,
+    focops_actor_loss,
+    focops_advantage,
+    focops_hand_loss,
+)
 from acpo_learner.core.networks import (
     DenseMLP,
     StackedCritics,
@@ -137,18 +142,26 @@ def _core_and_minibatch(config: OnPolicyConfig, train_cost_critics: bool = True)
     return core, mb
 
 
-def test_actor_gradient_matches_autograd_through_the_whole_actor():
+@pytest.mark.parametrize("hand_loss", [False, True], ids=["autograd_loss", "hand_loss"])
+def test_actor_gradient_matches_autograd_through_the_whole_actor(hand_loss):
     # FOCOPS's loss uses the ratio and the mean and log-std directly (its KL term); the
-    # entropy bonus adds another direct log-std term.
+    # entropy bonus adds another direct log-std term. Its update uses the hand-written form
+    # (no autograd at all), fed Â^F / λ_T in the reward-advantage slot.
     config = FOCOPSConfig(steps_per_epoch=8, entropy_coef=0.05)
     core, mb = _core_and_minibatch(config)
-    nu = torch.tensor(0.3)
+    nu, eta = torch.tensor(0.3), 0.0105  # eta: KL(new||old) is 0.007-0.017 on this batch
 
     def loss_fn(batch, pe):
-        return focops_actor_loss(batch, pe, nu, temperature=1.5, eta=0.02, adv_norm=True)
+        return focops_actor_loss(batch, pe, nu, temperature=1.5, eta=eta, adv_norm=True)
 
-    row, keys = core._actor_gradient(mb, loss_fn)
+    if hand_loss:
+        scaled = mb._replace(adv_r=focops_advantage(mb, nu, adv_norm=True) / 1.5)
+        hand = focops_hand_loss(eta, torch.exp(-2.0 * mb.log_std_old))
+        row, keys = core._actor_gradient(scaled, hand)
+    else:
+        row, keys = core._actor_gradient(mb, loss_fn)
     ours = [p.grad.clone() for p in core.actor.parameters()]
+    assert 0.0 < float(row[keys.index("focops/masked_fraction")]) < 1.0
 
     mean, log_std = core.actor(mb.obs)
     logp = gaussian_log_prob(mb.act, mean, log_std)

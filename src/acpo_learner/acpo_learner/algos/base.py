@@ -145,6 +145,27 @@ class PolicyEval(NamedTuple):
 
 
 ActorLoss = Callable[[Batch, PolicyEval], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+#: ``(loss, stats, dL/dlogp (B,), dL/dmean (B, A), dL/dlog_std (A,))``; a gradient may be None.
+HandGradient = tuple[
+    torch.Tensor,
+    dict[str, torch.Tensor],
+    torch.Tensor | None,
+    torch.Tensor | None,
+    torch.Tensor | None,
+]
+
+
+@dataclass(frozen=True)
+class HandActorLoss:
+    """An actor loss that returns its own gradient in (logp, mean, log_std), so that the
+    actor step runs without autograd: ``fn(mb, pe) -> HandGradient``, with ``pe`` holding
+    plain tensors. An autograd loss builds a graph and runs the backward engine on every
+    minibatch, which is a tenth of a minibatch's time (``bench/RESULTS.md``)."""
+
+    fn: Callable[[Batch, PolicyEval], HandGradient]
+
+    def __call__(self, mb: Batch, pe: PolicyEval) -> HandGradient:
+        return self.fn(mb, pe)
 
 
 class _ClippedSurrogate(torch.autograd.Function):
@@ -357,7 +378,7 @@ class OnPolicyCore:
     def policy_loop(
         self,
         batch: Batch,
-        actor_loss: ActorLoss,
+        actor_loss: ActorLoss | HandActorLoss,
         on_pass_end: Callable[[int], None] | None = None,
         train_actor: bool = True,
     ) -> dict[str, float]:
@@ -441,7 +462,9 @@ class OnPolicyCore:
             return 2.0 / b
         return (2.0 / b) * self.critic_mask.unsqueeze(1)
 
-    def _actor_step(self, mb: Batch, actor_loss: ActorLoss) -> tuple[torch.Tensor, list[str]]:
+    def _actor_step(
+        self, mb: Batch, actor_loss: ActorLoss | HandActorLoss
+    ) -> tuple[torch.Tensor, list[str]]:
         """One Adam step of the actor on ``mb`` with the algorithm's loss; returns its
         statistics (the loss's own, then ``loss/policy``) stacked, and their names."""
         stats = self._actor_gradient(mb, actor_loss)
@@ -449,14 +472,17 @@ class OnPolicyCore:
         self.actor_optimizer.step()
         return stats
 
-    def _actor_gradient(self, mb: Batch, actor_loss: ActorLoss) -> tuple[torch.Tensor, list[str]]:
+    def _actor_gradient(
+        self, mb: Batch, actor_loss: ActorLoss | HandActorLoss
+    ) -> tuple[torch.Tensor, list[str]]:
         """Write the actor's gradient of ``actor_loss`` on ``mb`` into its flat buffer.
 
-        Autograd runs only from the loss back to its inputs: the log-probabilities (and the
-        ratio computed from them), the Gaussian's mean and its log-std. The rest of the chain
-        is written by hand: d logp/d mean = z / std and d logp/d log_std = z^2 - 1 with
-        z = (a - mean) / std, then the MLP trunk (:meth:`DenseMLP.backward_into`). A test
-        checks the result against autograd through the whole actor.
+        The loss's gradient in its inputs (the log-probabilities, and the ratio computed from
+        them; the Gaussian's mean; its log-std) comes from autograd, or from the loss itself
+        for a :class:`HandActorLoss`. The rest of the chain is written by hand:
+        d logp/d mean = z / std and d logp/d log_std = z^2 - 1 with z = (a - mean) / std, then
+        the MLP trunk (:meth:`DenseMLP.backward_into`). A test checks the result against
+        autograd through the whole actor.
         """
         cfg = self.config
         net, log_std_param = self.actor.mean_net, self.actor.log_std
@@ -465,25 +491,40 @@ class OnPolicyCore:
             inv_std = torch.exp(-log_std_param)
             z = (mb.act - outputs[-1]) * inv_std
             logp = gaussian_log_prob_from_z(z, log_std_param)
-        mean = outputs[-1].requires_grad_()
-        log_std = log_std_param.detach().requires_grad_()
-        logp.requires_grad_()
-        ratio = torch.exp(logp - mb.logp_old)
-        loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
-        if cfg.entropy_coef:
-            loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
-        loss.backward()
+        if isinstance(actor_loss, HandActorLoss):
+            with torch.no_grad():
+                ratio = torch.exp(logp - mb.logp_old)
+                pe = PolicyEval(logp, ratio, outputs[-1], log_std_param.detach())
+                loss, loss_stats, g_logp, g_mean_direct, g_log_std_direct = actor_loss(mb, pe)
+                if cfg.entropy_coef:  # d entropy / d log_std = 1 per dimension
+                    loss = loss - cfg.entropy_coef * gaussian_entropy(pe.log_std)
+                    g_log_std_direct = (
+                        g_log_std_direct - cfg.entropy_coef
+                        if g_log_std_direct is not None
+                        else torch.full_like(pe.log_std, -cfg.entropy_coef)
+                    )
+        else:
+            mean = outputs[-1].requires_grad_()
+            log_std = log_std_param.detach().requires_grad_()
+            logp.requires_grad_()
+            ratio = torch.exp(logp - mb.logp_old)
+            loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
+            if cfg.entropy_coef:
+                loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
+            loss.backward()
+            g_logp, g_mean_direct, g_log_std_direct = logp.grad, mean.grad, log_std.grad
         with torch.no_grad():
-            g_logp = logp.grad if logp.grad is not None else torch.zeros_like(logp)
+            if g_logp is None:
+                g_logp = torch.zeros_like(logp)
             g_z = g_logp.unsqueeze(-1) * z
             g_mean = g_z * inv_std
-            if mean.grad is not None:
-                g_mean += mean.grad
+            if g_mean_direct is not None:
+                g_mean += g_mean_direct
             g_log_std = log_std_param.grad
             torch.sum(g_z * z, 0, out=g_log_std)
             g_log_std -= g_logp.sum()
-            if log_std.grad is not None:
-                g_log_std += log_std.grad
+            if g_log_std_direct is not None:
+                g_log_std += g_log_std_direct
             net.backward_into(outputs, g_mean)
             return torch.stack([*loss_stats.values(), loss]), [*loss_stats, "loss/policy"]
 

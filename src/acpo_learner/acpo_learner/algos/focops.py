@@ -30,7 +30,14 @@ from typing import Any
 
 import torch
 
-from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval
+from acpo_learner.algos.base import (
+    Algorithm,
+    Batch,
+    HandActorLoss,
+    HandGradient,
+    OnPolicyConfig,
+    PolicyEval,
+)
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
 from acpo_learner.config import option
 from acpo_learner.core.networks import gaussian_kl_terms
@@ -60,42 +67,62 @@ class FOCOPSConfig(OnPolicyConfig):
             raise ValueError(f"nu_init={self.nu_init} exceeds nu_max={self.nu_max}")
 
 
-class _FocopsLoss(torch.autograd.Function):
+@torch.no_grad()
+def focops_loss_and_gradient(
+    ratio: torch.Tensor,
+    mean: torch.Tensor,
+    log_std: torch.Tensor,
+    mean_old: torch.Tensor,
+    log_std_old: torch.Tensor,
+    adv_over_t: torch.Tensor,
+    eta: float,
+    inv_var_old: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, ...]:
     """``1/|B| Σ_t (k_t − r_t Â^F_t / λ_T) · 1[k_t ≤ η]`` and its gradient, written out.
 
-    With k_t = KL(π_θ || π_old) of diagonal Gaussians (``gaussian_kl``) and m_t the mask:
-    d/dr_t = −m_t Â^F_t / (λ_T |B|), d/dμ_t = m_t (μ_t − μ_old,t) / (σ_old² |B|) and
-    d/dlog σ = Σ_t m_t (σ²/σ_old² − 1) / |B|. One autograd node instead of about thirty operator
-    calls forward and back on every minibatch; a test compares it with autograd through
-    ``gaussian_kl``. Returns ``(loss, k, mask)``; only ``loss`` is differentiable.
+    With k_t = KL(π_θ || π_old) of diagonal Gaussians with a state-independent σ and m_t the
+    mask: dL/dr_t = −m_t Â^F_t / (λ_T |B|), dL/dμ_t = m_t (μ_t − μ_old,t) / (σ_old² |B|) and
+    dL/dlog σ = (σ²/σ_old² − 1) Σ_t m_t / |B|. ``inv_var_old`` (1/σ_old², the same for every
+    minibatch of an epoch) may be passed in precomputed. Returns ``(loss, k, mask, dL/dr,
+    dL/dμ, dL/dlog σ)``; a test compares them with autograd through ``gaussian_kl``.
     """
+    kl, diff, inv_var_old, var_ratio = gaussian_kl_terms(
+        mean, log_std, mean_old, log_std_old, inv_var_old
+    )
+    keep = (kl <= eta).to(ratio.dtype)
+    w = keep / keep.shape[0]
+    loss = ((kl - ratio * adv_over_t) * w).sum()
+    g_ratio = -w * adv_over_t
+    g_mean = diff * (w.unsqueeze(-1) * inv_var_old)
+    g_log_std = (var_ratio - 1.0) * w.sum()
+    return loss, kl, keep, g_ratio, g_mean, g_log_std
+
+
+class _FocopsLoss(torch.autograd.Function):
+    """:func:`focops_loss_and_gradient` as one autograd node (for :func:`focops_actor_loss`,
+    the autograd form of the loss). Returns ``(loss, k, mask)``; only ``loss`` is
+    differentiable."""
 
     @staticmethod
     def forward(ctx, ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta):
         if ctx.needs_input_grad[3] or ctx.needs_input_grad[4]:
             raise ValueError("the FOCOPS loss needs a detached pi_old")
-        kl, diff, inv_var_old, var_ratio = gaussian_kl_terms(mean, log_std, mean_old, log_std_old)
-        keep = (kl <= eta).to(ratio.dtype)
-        loss = ((kl - ratio * adv_over_t) * keep).mean()
-        ctx.save_for_backward(keep, diff, inv_var_old, var_ratio, adv_over_t)
-        ctx.log_std_shape = log_std.shape
+        loss, kl, keep, *grads = focops_loss_and_gradient(
+            ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta
+        )
+        ctx.save_for_backward(*grads)
         ctx.mark_non_differentiable(kl, keep)
         return loss, kl, keep
 
     @staticmethod
     def backward(ctx, grad, _grad_kl, _grad_keep):
-        keep, diff, inv_var_old, var_ratio, adv_over_t = ctx.saved_tensors
-        w = keep * (grad / keep.shape[0])
-        g_ratio = -w * adv_over_t
-        g_mean = w.unsqueeze(-1) * diff * inv_var_old
-        g_log_std = (w.unsqueeze(-1) * (var_ratio - 1.0)).sum_to_size(ctx.log_std_shape)
-        return g_ratio, g_mean, g_log_std, None, None, None, None
+        return *(g * grad for g in ctx.saved_tensors), None, None, None, None
 
 
 def focops_actor_loss(
     mb: Batch, pe: PolicyEval, nu: torch.Tensor, temperature: float, eta: float, adv_norm: bool
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_FOCOPS on a minibatch (§6); ``nu (1,)`` is fixed during the loop."""
+    """Loss_FOCOPS on a minibatch (§6), differentiable; ``nu (1,)`` is fixed during the loop."""
     return focops_scaled_loss(mb, pe, focops_advantage(mb, nu, adv_norm) / temperature, eta)
 
 
@@ -109,11 +136,28 @@ def focops_advantage(batch: Batch, nu: torch.Tensor, adv_norm: bool) -> torch.Te
 def focops_scaled_loss(
     mb: Batch, pe: PolicyEval, adv_over_t: torch.Tensor, eta: float
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_FOCOPS given the minibatch's Â^F / λ_T (the update forms it once per epoch)."""
+    """Loss_FOCOPS given the minibatch's Â^F / λ_T, differentiable."""
     loss, kl_new_old, keep = _FocopsLoss.apply(
         pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, adv_over_t, eta
     )
-    return loss, {
+    return loss, focops_stats(kl_new_old, keep)
+
+
+def focops_hand_loss(eta: float, inv_var_old: torch.Tensor) -> HandActorLoss:
+    """Loss_FOCOPS with its gradient, for minibatches whose reward-advantage slot holds
+    Â^F / λ_T (what the update feeds the PPO loop)."""
+
+    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
+        value, kl, keep, g_ratio, g_mean, g_log_std = focops_loss_and_gradient(
+            pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, mb.adv_r, eta, inv_var_old
+        )
+        return value, focops_stats(kl, keep), g_ratio * pe.ratio, g_mean, g_log_std
+
+    return HandActorLoss(loss)
+
+
+def focops_stats(kl_new_old: torch.Tensor, keep: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {
         "focops/masked_fraction": 1.0 - keep.mean(),
         "focops/kl_new_old": kl_new_old.mean(),
     }
@@ -145,10 +189,7 @@ class FOCOPS(Algorithm):
         # ν is fixed during the loop: Â^F / λ_T is formed once and rides in the minibatches'
         # reward-advantage slot (the same numbers focops_actor_loss forms per minibatch).
         scaled = focops_advantage(batch, nu_t, cfg.focops_adv_norm) / cfg.focops_lam
-
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return focops_scaled_loss(mb, pe, mb.adv_r, cfg.focops_eta)
-
+        loss = focops_hand_loss(cfg.focops_eta, torch.exp(-2.0 * batch.log_std_old))
         stats.update(core.policy_loop(batch._replace(adv_r=scaled), loss))
         stats["focops/nu"] = float(nu[0])
         stats["focops/nu_skipped"] = float(not ctx.jc_valid)

@@ -155,15 +155,20 @@ def gaussian_kl(
 
 
 def gaussian_kl_terms(
-    mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
+    mean_p: torch.Tensor,
+    log_std_p: torch.Tensor,
+    mean_q: torch.Tensor,
+    log_std_q: torch.Tensor,
+    inv_var_q: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`gaussian_kl` and the pieces its gradient in p is made of:
-    ``(kl, μ_p − μ_q, 1/σ_q², σ_p²/σ_q²)``."""
+    ``(kl, μ_p − μ_q, 1/σ_q², σ_p²/σ_q²)``; ``inv_var_q`` may be passed in precomputed."""
     two_log_ratio = 2.0 * (log_std_p - log_std_q)
     var_ratio = torch.exp(two_log_ratio)
     sigma_part = (var_ratio - two_log_ratio).sum(-1) - mean_p.shape[-1]
     diff = mean_p - mean_q
-    inv_var_q = torch.exp(-2.0 * log_std_q)
+    if inv_var_q is None:
+        inv_var_q = torch.exp(-2.0 * log_std_q)
     return 0.5 * ((diff * diff * inv_var_q).sum(-1) + sigma_part), diff, inv_var_q, var_ratio
 
 
