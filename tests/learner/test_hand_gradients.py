@@ -7,23 +7,37 @@ must equal what autograd derives from the plain forward formulas.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
+from acpo_learner.algos.acpo import ACPOConfig, acpo_actor_loss, acpo_loss_and_gradient
 from acpo_learner.algos.base import (
     Batch,
+    HandActorLoss,
     OnPolicyConfig,
     OnPolicyCore,
     PolicyEval,
     clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
     pessimistic_cost_surrogate,
+    plain_cost_surrogate,
+    plain_surrogate_and_slope,
 )
 from acpo_learner.algos.focops import (
     FOCOPSConfig,
     focops_actor_loss,
     focops_advantage,
     focops_hand_loss,
+)
+from acpo_learner.algos.p3o import P3OConfig, p3o_actor_loss, p3o_loss_and_gradient
+from acpo_learner.algos.ppo import PPOConfig, ppo_actor_loss, ppo_hand_loss
+from acpo_learner.algos.ppo_lag import (
+    PPOLagConfig,
+    clipped_advantage_hand_loss,
+    clipped_advantage_loss,
 )
 from acpo_learner.core.networks import (
     DenseMLP,
@@ -84,35 +98,34 @@ def _ratios_with_clipped_and_boundary_values() -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float64)
 
 
-def test_clipped_surrogates_have_autograds_value_and_gradient():
+def test_surrogate_slopes_are_autograds_derivative_of_the_reference_forms():
     rng = np.random.default_rng(3)
     ratio0 = _ratios_with_clipped_and_boundary_values()
     adv = torch.tensor(rng.normal(size=12))
     adv_c = torch.tensor(rng.normal(size=(12, 2)))
     clip = 0.2
-
-    r = ratio0.clone().requires_grad_()
-    ours = clipped_reward_surrogate(r, adv, clip)
-    (g_ours,) = torch.autograd.grad(ours, r)
-    r = ratio0.clone().requires_grad_()
-    theirs = torch.min(r * adv, torch.clamp(r, 1 - clip, 1 + clip) * adv).mean()
-    (g_theirs,) = torch.autograd.grad(theirs, r)
-    torch.testing.assert_close(ours, theirs)
-    torch.testing.assert_close(g_ours, g_theirs)
-    assert (g_theirs == 0).any() and (g_theirs != 0).any()  # both kinds of sample are present
-
     weights = torch.tensor([0.7, -1.3], dtype=torch.float64)
-    r = ratio0.clone().requires_grad_()
-    ours = pessimistic_cost_surrogate(r, adv_c, clip)
-    (g_ours,) = torch.autograd.grad((ours * weights).sum(), r)
-    r = ratio0.clone().requires_grad_()
-    rc = r.unsqueeze(-1)
-    theirs = torch.max(rc * adv_c, torch.clamp(rc, 1 - clip, 1 + clip) * adv_c).mean(0)
-    (g_theirs,) = torch.autograd.grad((theirs * weights).sum(), r)
-    torch.testing.assert_close(ours, theirs)
-    torch.testing.assert_close(g_ours, g_theirs)
 
-    # And a numerical check away from the kinks.
+    cases = [
+        (lambda x: clipped_reward_surrogate(x, adv, clip), (adv, clip, False), None),
+        (lambda x: pessimistic_cost_surrogate(x, adv_c, clip), (adv_c, clip, True), weights),
+    ]
+    for reference, args, w in cases:
+        r = ratio0.clone().requires_grad_()
+        theirs = reference(r)
+        (g_theirs,) = torch.autograd.grad(theirs if w is None else (theirs * w).sum(), r)
+        value, slope = clipped_surrogate_and_slope(ratio0, *args)
+        torch.testing.assert_close(value, theirs.detach())
+        torch.testing.assert_close(slope if w is None else slope @ w, g_theirs)
+        assert (slope == 0).any() and (slope != 0).any()  # clipped and unclipped samples
+
+    r = ratio0.clone().requires_grad_()
+    (g_theirs,) = torch.autograd.grad((plain_cost_surrogate(r, adv_c) * weights).sum(), r)
+    value, slope = plain_surrogate_and_slope(ratio0, adv_c)
+    torch.testing.assert_close(value, plain_cost_surrogate(ratio0, adv_c))
+    torch.testing.assert_close(slope @ weights, g_theirs)
+
+    # And the reference forms against finite differences away from the kinks.
     r = torch.tensor([0.5, 0.9, 1.1, 1.5], dtype=torch.float64, requires_grad=True)
     a = torch.tensor([1.0, -2.0, 0.5, 3.0], dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda x: clipped_reward_surrogate(x, a, clip), (r,))
@@ -173,6 +186,61 @@ def test_actor_gradient_matches_autograd_through_the_whole_actor(hand_loss):
         torch.testing.assert_close(g_ours, g_ref, rtol=1e-5, atol=1e-6)
     assert keys[-1] == "loss/policy"
     assert float(row[-1]) == pytest.approx(float(loss.detach()), rel=1e-6)
+
+
+def _hand_and_reference_losses(name: str, cost_clip: str):
+    """(config, reference autograd loss, the hand loss the update runs) of an algorithm."""
+    shift = torch.tensor([0.5, -0.3])
+    offset = torch.tensor([0.4, -5.0])  # P3O: one penalty active, one not
+    if name == "ppo":
+        return PPOConfig(), lambda mb, pe: ppo_actor_loss(mb, pe, 0.2), ppo_hand_loss(0.2)
+    if name == "ppo_lag":  # (and CPPOPID): the combined advantage rides in adv_r
+        reference = lambda mb, pe: clipped_advantage_loss(pe, mb.adv_r, 0.2)  # noqa: E731
+        return PPOLagConfig(), reference, clipped_advantage_hand_loss(0.2)
+    if name == "acpo":
+        cfg = ACPOConfig(cost_clip=cost_clip, rho=0.3)
+        reference = lambda mb, pe: acpo_actor_loss(mb, pe, cfg, shift)  # noqa: E731
+        hand = HandActorLoss(lambda mb, pe: acpo_loss_and_gradient(mb, pe, cfg, shift))
+        return cfg, reference, hand
+    cfg = P3OConfig(p3o_cost_clip=cost_clip, kappa=1.5)
+    reference = lambda mb, pe: p3o_actor_loss(mb, pe, cfg, offset)  # noqa: E731
+    return cfg, reference, HandActorLoss(lambda mb, pe: p3o_loss_and_gradient(mb, pe, cfg, offset))
+
+
+@pytest.mark.parametrize(
+    ("name", "cost_clip"),
+    [
+        ("ppo", ""),
+        ("ppo_lag", ""),
+        ("acpo", "pessimistic_max"),
+        ("acpo", "none"),
+        ("p3o", "pessimistic_max"),
+        ("p3o", "none"),
+    ],
+)
+def test_hand_losses_give_the_reference_losses_value_statistics_and_gradient(name, cost_clip):
+    config, reference, hand = _hand_and_reference_losses(name, cost_clip)
+    config = dataclasses.replace(config, steps_per_epoch=8, entropy_coef=0.02)
+    core, mb = _core_and_minibatch(config)
+    with torch.no_grad():  # ratios inside and outside the clip range
+        mean, log_std = core.actor(mb.obs)
+        logp = gaussian_log_prob(mb.act, mean, log_std)
+    noise = torch.randn(13, generator=torch.Generator().manual_seed(6))
+    mb = mb._replace(logp_old=logp + 0.3 * noise)
+    ratio = torch.exp(logp - mb.logp_old)
+    assert ((ratio - 1).abs() > 0.2).any() and ((ratio - 1).abs() < 0.2).any()
+
+    rows = []
+    for loss in (reference, hand):
+        row, keys = core._actor_gradient(mb, loss)
+        rows.append((row, keys, [p.grad.clone() for p in core.actor.parameters()]))
+    (row_ref, keys_ref, g_ref), (row_hand, keys_hand, g_hand) = rows
+    assert keys_hand == keys_ref
+    torch.testing.assert_close(row_hand, row_ref)
+    for a, b in zip(g_hand, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    if name == "p3o":
+        assert [float(row_ref[keys_ref.index(f"p3o/active/{k}")]) for k in (0, 1)] == [1.0, 0.0]
 
 
 @pytest.mark.parametrize("train_cost_critics", [True, False])

@@ -28,9 +28,13 @@ from acpo_learner.algos.base import (
     Algorithm,
     Batch,
     EpochContext,
+    HandActorLoss,
+    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
+    cost_surrogate_and_slope,
     pessimistic_cost_surrogate,
     plain_cost_surrogate,
     suffix,
@@ -166,6 +170,22 @@ def acpo_actor_loss(
     return loss, {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.detach()}
 
 
+def acpo_loss_and_gradient(
+    mb: Batch, pe: PolicyEval, config: ACPOConfig, shift: torch.Tensor
+) -> HandGradient:
+    """:func:`acpo_actor_loss` with its gradient (what the update runs):
+    dL/dr_t = κ (ρ Σ_k u_k dS_c,k/dr_t − dS_r/dr_t), u = κ S_c + shift."""
+    kappa, rho = config.surrogate_scale, config.rho
+    s_r, slope_r = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, config.clip)
+    pessimistic = config.cost_clip == "pessimistic_max"
+    s_c, slope_c = cost_surrogate_and_slope(pe.ratio, mb.adv_c, config.clip, pessimistic)
+    u = kappa * s_c + shift
+    proximal = (0.5 * rho * (u * u)).sum()
+    g_ratio = slope_c @ (kappa * rho * u) - kappa * slope_r
+    stats = {"acpo/reward_surrogate": s_r, "acpo/proximal": proximal}
+    return proximal - kappa * s_r, stats, g_ratio * pe.ratio, None, None
+
+
 def proximal_shift(
     offset: np.ndarray, xi: np.ndarray, lam: np.ndarray, rho: float
 ) -> torch.Tensor:
@@ -215,14 +235,16 @@ class ACPO(Algorithm):
         # admm_update=per_pass): the shift is recomputed only when the ADMM state changes.
         shift: dict[str, Any] = {}
 
-        def loss(mb: Batch, pe: PolicyEval):
+        def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
             if shift.get("state") is not self.admm:
                 shift["state"] = self.admm
                 shift["value"] = proximal_shift(offset, self.admm.xi, self.admm.lam, cfg.rho)
-            return acpo_actor_loss(mb, pe, cfg, shift["value"])
+            return acpo_loss_and_gradient(mb, pe, cfg, shift["value"])
 
         per_pass = cfg.admm_update == "per_pass"
-        stats.update(core.policy_loop(batch, loss, on_pass_end=admm if per_pass else None))
+        stats.update(
+            core.policy_loop(batch, HandActorLoss(loss), on_pass_end=admm if per_pass else None)
+        )
         if not per_pass:
             admm()
         else:

@@ -168,49 +168,59 @@ class HandActorLoss:
         return self.fn(mb, pe)
 
 
-class _ClippedSurrogate(torch.autograd.Function):
-    """Mean over samples of ``min`` (or, pessimistic, ``max``) of ``(r A, clip(r) A)``.
-
-    The backward is written out: d/dr = A where the unclipped term is the one selected
-    (ties included), 0 where the clipped one is. That is exactly what autograd derives
-    through min/clamp (a test compares them), in one node instead of about twelve operator
-    calls; it runs for every surrogate of every minibatch.
-    """
-
-    @staticmethod
-    def forward(ctx, ratio, adv, clip, pessimistic):
-        r = ratio if adv.dim() == 1 else ratio.unsqueeze(-1)
-        unclipped = r * adv
-        clipped = torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv
-        if pessimistic:
-            value, selected = torch.maximum(unclipped, clipped), unclipped >= clipped
-        else:
-            value, selected = torch.minimum(unclipped, clipped), unclipped <= clipped
-        ctx.save_for_backward(adv * selected)
-        return value.mean(0)
-
-    @staticmethod
-    def backward(ctx, grad):
-        (slope,) = ctx.saved_tensors
-        g = slope * (grad / slope.shape[0])
-        return (g if g.dim() == 1 else g.sum(-1)), None, None, None
-
-
 def clipped_reward_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
-    """S_r: mean of min(r A, clip(r) A) (to be maximised), §1.1."""
-    return _ClippedSurrogate.apply(ratio, adv, clip, False)
+    """S_r: mean of min(r A, clip(r) A) (to be maximised), §1.1. Differentiable (the
+    reference form; the updates use :func:`clipped_surrogate_and_slope`)."""
+    return torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
 
 
 def pessimistic_cost_surrogate(
     ratio: torch.Tensor, adv_c: torch.Tensor, clip: float
 ) -> torch.Tensor:
     """S_c per constraint: mean of max(r A_c, clip(r) A_c), ``adv_c (B, K) -> (K,)``, §1.1."""
-    return _ClippedSurrogate.apply(ratio, adv_c, clip, True)
+    r = ratio.unsqueeze(-1)
+    return torch.max(r * adv_c, torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv_c).mean(0)
 
 
 def plain_cost_surrogate(ratio: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
     """Unclipped S_c per constraint: mean of r A_c, ``(B, K) -> (K,)``."""
     return (ratio.unsqueeze(-1) * adv_c).mean(0)
+
+
+@torch.no_grad()
+def clipped_surrogate_and_slope(
+    ratio: torch.Tensor, adv: torch.Tensor, clip: float, pessimistic: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`clipped_reward_surrogate` (``adv (B,)``) or, pessimistic,
+    :func:`pessimistic_cost_surrogate` (``adv (B, K)``), with its derivative in each ratio:
+    dS/dr_t = A_t / B where the unclipped term is the one selected (ties included), 0 where
+    the clipped one is; that is what autograd derives through min/max and clamp (a test
+    compares them). Returns ``(S, dS/dr)`` with dS/dr shaped like ``adv``."""
+    r = ratio if adv.dim() == 1 else ratio.unsqueeze(-1)
+    unclipped = r * adv
+    clipped = torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv
+    if pessimistic:
+        value, selected = torch.maximum(unclipped, clipped), unclipped >= clipped
+    else:
+        value, selected = torch.minimum(unclipped, clipped), unclipped <= clipped
+    return value.mean(0), adv * (selected / adv.shape[0])
+
+
+@torch.no_grad()
+def plain_surrogate_and_slope(
+    ratio: torch.Tensor, adv_c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`plain_cost_surrogate` and its derivative in each ratio, ``A_c / B (B, K)``."""
+    return (ratio.unsqueeze(-1) * adv_c).mean(0), adv_c / adv_c.shape[0]
+
+
+def cost_surrogate_and_slope(
+    ratio: torch.Tensor, adv_c: torch.Tensor, clip: float, pessimistic: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pessimistic or the plain cost surrogate (K,), with dS_c/dr (B, K)."""
+    if pessimistic:
+        return clipped_surrogate_and_slope(ratio, adv_c, clip, pessimistic=True)
+    return plain_surrogate_and_slope(ratio, adv_c)
 
 
 class OnPolicyCore:

@@ -19,9 +19,9 @@ from typing import Any
 
 import torch
 
-from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval, suffix
+from acpo_learner.algos.base import Algorithm, OnPolicyConfig, suffix
 from acpo_learner.algos.lagrange import PIDLagrange
-from acpo_learner.algos.ppo_lag import clipped_advantage_loss, with_combined_advantage
+from acpo_learner.algos.ppo_lag import clipped_advantage_hand_loss, with_combined_advantage
 from acpo_learner.config import option
 
 
@@ -78,10 +78,7 @@ class CPPOPID(Algorithm):
         lam = self.pid.value
         lam_t = torch.as_tensor(lam, dtype=torch.float32)
         batch, stats = core.prepare_batch()
-
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return clipped_advantage_loss(pe, mb.adv_r, cfg.clip)  # = lagrangian_actor_loss
-
+        loss = clipped_advantage_hand_loss(cfg.clip)  # = lagrangian_actor_loss
         stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         error = ctx.jc - ctx.limits

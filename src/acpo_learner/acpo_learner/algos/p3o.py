@@ -24,9 +24,13 @@ import torch
 from acpo_learner.algos.base import (
     Algorithm,
     Batch,
+    HandActorLoss,
+    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
+    cost_surrogate_and_slope,
     pessimistic_cost_surrogate,
     plain_cost_surrogate,
     suffix,
@@ -62,6 +66,28 @@ def p3o_actor_loss(
     constraint = s_cost + config.p3o_offset_scale * offset  # (K,)
     penalty = config.kappa * torch.relu(constraint)
     loss = -s_r + penalty.sum()
+    return loss, p3o_stats(s_r, s_cost, constraint, penalty)
+
+
+def p3o_loss_and_gradient(
+    mb: Batch, pe: PolicyEval, config: P3OConfig, offset: torch.Tensor
+) -> HandGradient:
+    """:func:`p3o_actor_loss` with its gradient (what the update runs):
+    dL/dr_t = κ Σ_k 1[constraint_k > 0] dS^cost_k/dr_t − dS_r/dr_t."""
+    s_r, slope_r = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, config.clip)
+    pessimistic = config.p3o_cost_clip == "pessimistic_max"
+    s_cost, slope_c = cost_surrogate_and_slope(pe.ratio, mb.adv_c, config.clip, pessimistic)
+    constraint = s_cost + config.p3o_offset_scale * offset
+    active = constraint > 0
+    penalty = config.kappa * torch.relu(constraint)
+    g_ratio = slope_c @ (config.kappa * active) - slope_r
+    stats = p3o_stats(s_r, s_cost, constraint, penalty)
+    return penalty.sum() - s_r, stats, g_ratio * pe.ratio, None, None
+
+
+def p3o_stats(
+    s_r: torch.Tensor, s_cost: torch.Tensor, constraint: torch.Tensor, penalty: torch.Tensor
+) -> dict[str, torch.Tensor]:
     k = s_cost.shape[0]
     stats = {"p3o/reward_surrogate": s_r.detach()}
     for i in range(k):
@@ -69,7 +95,7 @@ def p3o_actor_loss(
         stats[f"p3o/active{s}"] = (constraint[i] > 0).float().detach()
         stats[f"p3o/penalty{s}"] = penalty[i].detach()
         stats[f"p3o/cost_surrogate{s}"] = s_cost[i].detach()
-    return loss, stats
+    return stats
 
 
 class P3O(Algorithm):
@@ -87,10 +113,10 @@ class P3O(Algorithm):
         offset_t = torch.as_tensor(offset, dtype=torch.float32)
         batch, stats = core.prepare_batch()
 
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return p3o_actor_loss(mb, pe, cfg, offset_t)
+        def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
+            return p3o_loss_and_gradient(mb, pe, cfg, offset_t)
 
-        stats.update(core.policy_loop(batch, loss))
+        stats.update(core.policy_loop(batch, HandActorLoss(loss)))
         stats["p3o/offset_unknown"] = float(not ctx.jc_valid)
         stats.update(core.finish_epoch(ctx))
         return stats

@@ -18,9 +18,12 @@ import torch
 from acpo_learner.algos.base import (
     Algorithm,
     Batch,
+    HandActorLoss,
+    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
 )
 
 
@@ -32,9 +35,19 @@ class PPOConfig(OnPolicyConfig):
 def ppo_actor_loss(
     mb: Batch, pe: PolicyEval, clip: float
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_PPO = −S_r(θ; B) on a minibatch."""
+    """Loss_PPO = −S_r(θ; B) on a minibatch (differentiable reference form)."""
     s_r = clipped_reward_surrogate(pe.ratio, mb.adv_r, clip)
     return -s_r, {"ppo/reward_surrogate": s_r.detach()}
+
+
+def ppo_hand_loss(clip: float) -> HandActorLoss:
+    """:func:`ppo_actor_loss` with its gradient (what the update runs)."""
+
+    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
+        s_r, slope = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, clip)
+        return -s_r, {"ppo/reward_surrogate": s_r}, -slope * pe.ratio, None, None
+
+    return HandActorLoss(loss)
 
 
 class PPO(Algorithm):
@@ -49,10 +62,6 @@ class PPO(Algorithm):
         # §8: rollout done → batch → PPO loop with −S_r → LR step.
         ctx = core.context()
         batch, stats = core.prepare_batch()
-
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return ppo_actor_loss(mb, pe, cfg.clip)
-
-        stats.update(core.policy_loop(batch, loss))
+        stats.update(core.policy_loop(batch, ppo_hand_loss(cfg.clip)))
         stats.update(core.finish_epoch(ctx))
         return stats

@@ -22,9 +22,12 @@ import torch
 from acpo_learner.algos.base import (
     Algorithm,
     Batch,
+    HandActorLoss,
+    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
     suffix,
 )
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
@@ -57,9 +60,21 @@ def lagrangian_actor_loss(
 def clipped_advantage_loss(
     pe: PolicyEval, adv: torch.Tensor, clip: float
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """−S(θ; B) on a given per-sample advantage (the combined Â^L of the minibatch)."""
+    """−S(θ; B) on a given per-sample advantage (the combined Â^L of the minibatch),
+    differentiable (the reference form)."""
     surrogate = clipped_reward_surrogate(pe.ratio, adv, clip)
     return -surrogate, {"lagrange/surrogate": surrogate.detach()}
+
+
+def clipped_advantage_hand_loss(clip: float) -> HandActorLoss:
+    """:func:`clipped_advantage_loss` on ``mb.adv_r`` with its gradient, for the batch of
+    :func:`with_combined_advantage` (what PPO-Lag's and CPPOPID's updates run)."""
+
+    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
+        surrogate, slope = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, clip)
+        return -surrogate, {"lagrange/surrogate": surrogate}, -slope * pe.ratio, None, None
+
+    return HandActorLoss(loss)
 
 
 def with_combined_advantage(batch: Batch, lam: torch.Tensor) -> Batch:
@@ -90,10 +105,7 @@ class PPOLag(Algorithm):
         lam = self.multiplier.value
         lam_t = torch.as_tensor(lam, dtype=torch.float32)
         batch, stats = core.prepare_batch()
-
-        def loss(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-            return clipped_advantage_loss(pe, mb.adv_r, cfg.clip)  # = lagrangian_actor_loss
-
+        loss = clipped_advantage_hand_loss(cfg.clip)  # = lagrangian_actor_loss
         stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         for i in range(core.num_costs):
