@@ -8,7 +8,8 @@ For a task and N vector envs it prints:
    20 000 steps/epoch, minibatch 64, up to 40 passes with KL early stop, 64-64 networks);
 
 and the ratios rollout/raw and training/raw, plus the update's share of the epoch and the
-number of passes actually run. ``--tasks-only`` instead reports raw step rate and mean reset
+number of passes actually run; ``--breakdown`` adds the µs per vector step spent in ``act``,
+the env step and ``record``. ``--tasks-only`` instead reports raw step rate and mean reset
 time for every registered task (N = 1).
 
     python bench/throughput.py --task SafetyHalfCheetahVelocity-v1 --num-envs 8 --epochs 2
@@ -41,6 +42,11 @@ def raw_steps_per_second(task: str, num_envs: int, steps: int, seed: int = 0) ->
     return (len(actions) * num_envs) / elapsed
 
 
+def transition(obs: np.ndarray, action: np.ndarray, logp: np.ndarray, out) -> Transition:
+    fields = (out.reward, out.cost, out.terminated, out.truncated, out.next_obs)
+    return Transition(obs, action, logp, *fields)
+
+
 def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_kwargs: dict):
     """``epochs`` epochs of the runner's loop (no checkpoint/metrics I/O); per-epoch timings."""
     env = VectorEnv(task, num_envs, seed=0)
@@ -54,18 +60,7 @@ def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_k
         while not algo.epoch_ready:
             action, logp = algo.act(obs)
             out = env.step(action)
-            algo.record(
-                Transition(
-                    obs,
-                    action,
-                    logp,
-                    out.reward,
-                    out.cost,
-                    out.terminated,
-                    out.truncated,
-                    out.next_obs,
-                )
-            )
+            algo.record(transition(obs, action, logp, out))
             obs = out.obs
         rollout = time.perf_counter() - start
         stats = algo.update()
@@ -73,6 +68,36 @@ def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_k
         rows.append((rollout, total, stats))
     env.close()
     return config, rows
+
+
+def rollout_breakdown(task: str, num_envs: int, algo_name: str, config_kwargs: dict) -> dict:
+    """One epoch's rollout with each part timed: µs per vector step in ``act``, ``env.step``
+    and ``record`` (timer overhead, ~0.1 µs a call, included), and in the whole loop."""
+    env = VectorEnv(task, num_envs, seed=0)
+    cls = get_algorithm(algo_name)
+    config = cls.config_class(**config_kwargs)
+    algo = cls(config, env.obs_dim, env.act_dim, num_envs, env.num_costs, seed=0)
+    clock = time.perf_counter
+    act_s = env_s = record_s = 0.0
+    start = clock()
+    obs = env.reset_epoch(0)
+    while not algo.epoch_ready:
+        t0 = clock()
+        action, logp = algo.act(obs)
+        t1 = clock()
+        out = env.step(action)
+        t2 = clock()
+        algo.record(transition(obs, action, logp, out))
+        t3 = clock()
+        act_s, env_s, record_s = act_s + t1 - t0, env_s + t2 - t1, record_s + t3 - t2
+        obs = out.obs
+    total = clock() - start
+    env.close()
+    steps = config.steps_per_epoch // num_envs
+    return {
+        name: seconds / steps * 1e6
+        for name, seconds in (("act", act_s), ("env", env_s), ("record", record_s), ("all", total))
+    }
 
 
 def task_table(steps: int) -> None:
@@ -97,6 +122,11 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2, help="training epochs to time")
     parser.add_argument("--raw-steps", type=int, default=20_000)
     parser.add_argument("--tasks-only", action="store_true")
+    parser.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="also time act / env step / record per vector step in one extra rollout",
+    )
     parser.add_argument(
         "--set",
         nargs="*",
@@ -130,6 +160,13 @@ def main() -> None:
             f"({training / raw:.1%} of raw) | update {update_share:.0%} of the epoch, "
             f"passes {passes}, {update_s / minibatches * 1e3:.2f} ms/minibatch"
         )
+        if args.breakdown:
+            us = rollout_breakdown(args.task, n, args.algorithm, config_kwargs)
+            print(
+                f"N={n:<3} per vector step: act {us['act']:.1f} µs, env {us['env']:.1f} µs, "
+                f"record {us['record']:.1f} µs, whole loop {us['all']:.1f} µs "
+                f"(raw step {n / raw * 1e6:.1f} µs)"
+            )
 
 
 if __name__ == "__main__":
