@@ -1,8 +1,9 @@
 """The training loop's hand-written gradients against autograd.
 
-The update computes the MLP trunks' backward passes, the log-probability chain and the clipped
-surrogates' derivatives by hand (``core/networks.py``, ``algos/base.py``); every one of them
-must equal what autograd derives from the plain forward formulas.
+The update computes the MLP trunks' backward passes, the log-probability chain, the clipped
+surrogates' derivatives and every algorithm's actor-loss gradient by hand (``core/networks.py``,
+``algos/``); every one of them must equal what autograd derives from the plain forward
+formulas, the differentiable reference forms the algorithm modules keep.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from acpo_learner.algos.focops import (
     focops_actor_loss,
     focops_advantage,
     focops_hand_loss,
+    focops_loss_and_gradient,
 )
 from acpo_learner.algos.p3o import P3OConfig, p3o_actor_loss, p3o_loss_and_gradient
 from acpo_learner.algos.ppo import PPOConfig, ppo_actor_loss, ppo_hand_loss
@@ -296,7 +298,7 @@ def test_critic_moments_saved_in_the_old_layout_are_reordered_on_load():
             )
 
 
-def test_focops_loss_gradient_matches_autograd_through_gaussian_kl():
+def test_focops_hand_gradient_matches_autograd_of_the_reference_form():
     from acpo_learner.core.networks import gaussian_kl
 
     torch.manual_seed(5)
@@ -319,21 +321,26 @@ def test_focops_loss_gradient_matches_autograd_through_gaussian_kl():
     )
     nu = torch.tensor([0.4], dtype=torch.float64)
 
-    leaves = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
-    pe = PolicyEval(None, leaves[0], leaves[1], leaves[2])
-    ours, stats = focops_actor_loss(mb, pe, nu, temperature, eta, adv_norm=True)
-    g_ours = torch.autograd.grad(ours, leaves)
+    adv_over_t = focops_advantage(mb, nu, adv_norm=True) / temperature
+    value, kl, keep, *g_ours = focops_loss_and_gradient(
+        ratio0, mean0, log_std0, mean_old, log_std_old, adv_over_t, eta
+    )
 
     ref = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
-    kl = gaussian_kl(ref[1], ref[2], mean_old, log_std_old)
-    keep = (kl.detach() <= eta).double()
-    adv = (mb.adv_r - (adv_c * nu).sum(-1)) / (1.0 + nu.sum())
-    theirs = ((kl - ref[0] * adv / temperature) * keep).mean()
+    theirs, stats = focops_actor_loss(mb, PolicyEval(None, *ref), nu, temperature, eta, True)
     g_theirs = torch.autograd.grad(theirs, ref)
+    # The reference form is the spec's formula.
+    kl_ref = gaussian_kl(ref[1], ref[2], mean_old, log_std_old).detach()
+    keep_ref = (kl_ref <= eta).double()
+    adv = (mb.adv_r - (adv_c * nu).sum(-1)) / (1.0 + nu.sum())
+    expected = ((kl_ref - ratio0 * adv / temperature) * keep_ref).mean()
 
     assert 0 < float(keep.mean()) < 1  # both masked and kept samples
-    torch.testing.assert_close(ours, theirs)
+    torch.testing.assert_close(value, theirs.detach())
+    torch.testing.assert_close(theirs.detach(), expected)
+    torch.testing.assert_close(kl, kl_ref)
+    torch.testing.assert_close(keep, keep_ref)
     assert float(stats["focops/masked_fraction"]) == pytest.approx(1 - float(keep.mean()))
-    assert float(stats["focops/kl_new_old"]) == pytest.approx(float(kl.detach().mean()))
+    assert float(stats["focops/kl_new_old"]) == pytest.approx(float(kl.mean()))
     for g_a, g_b in zip(g_ours, g_theirs, strict=True):
         torch.testing.assert_close(g_a, g_b)

@@ -40,7 +40,7 @@ from acpo_learner.algos.base import (
 )
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
 from acpo_learner.config import option
-from acpo_learner.core.networks import gaussian_kl_terms
+from acpo_learner.core.networks import gaussian_kl, gaussian_kl_terms
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,8 @@ def focops_loss_and_gradient(
     mask: dL/dr_t = −m_t Â^F_t / (λ_T |B|), dL/dμ_t = m_t (μ_t − μ_old,t) / (σ_old² |B|) and
     dL/dlog σ = (σ²/σ_old² − 1) Σ_t m_t / |B|. ``inv_var_old`` (1/σ_old², the same for every
     minibatch of an epoch) may be passed in precomputed. Returns ``(loss, k, mask, dL/dr,
-    dL/dμ, dL/dlog σ)``; a test compares them with autograd through ``gaussian_kl``.
+    dL/dμ, dL/dlog σ)``; a test compares them with autograd through
+    :func:`focops_scaled_loss`.
     """
     kl, diff, inv_var_old, var_ratio = gaussian_kl_terms(
         mean, log_std, mean_old, log_std_old, inv_var_old
@@ -96,27 +97,6 @@ def focops_loss_and_gradient(
     g_mean = diff * (w.unsqueeze(-1) * inv_var_old)
     g_log_std = (var_ratio - 1.0) * w.sum()
     return loss, kl, keep, g_ratio, g_mean, g_log_std
-
-
-class _FocopsLoss(torch.autograd.Function):
-    """:func:`focops_loss_and_gradient` as one autograd node (for :func:`focops_actor_loss`,
-    the autograd form of the loss). Returns ``(loss, k, mask)``; only ``loss`` is
-    differentiable."""
-
-    @staticmethod
-    def forward(ctx, ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta):
-        if ctx.needs_input_grad[3] or ctx.needs_input_grad[4]:
-            raise ValueError("the FOCOPS loss needs a detached pi_old")
-        loss, kl, keep, *grads = focops_loss_and_gradient(
-            ratio, mean, log_std, mean_old, log_std_old, adv_over_t, eta
-        )
-        ctx.save_for_backward(*grads)
-        ctx.mark_non_differentiable(kl, keep)
-        return loss, kl, keep
-
-    @staticmethod
-    def backward(ctx, grad, _grad_kl, _grad_keep):
-        return *(g * grad for g in ctx.saved_tensors), None, None, None, None
 
 
 def focops_actor_loss(
@@ -136,11 +116,12 @@ def focops_advantage(batch: Batch, nu: torch.Tensor, adv_norm: bool) -> torch.Te
 def focops_scaled_loss(
     mb: Batch, pe: PolicyEval, adv_over_t: torch.Tensor, eta: float
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_FOCOPS given the minibatch's Â^F / λ_T, differentiable."""
-    loss, kl_new_old, keep = _FocopsLoss.apply(
-        pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, adv_over_t, eta
-    )
-    return loss, focops_stats(kl_new_old, keep)
+    """Loss_FOCOPS given the minibatch's Â^F / λ_T, differentiable (the reference form; the
+    update runs :func:`focops_hand_loss`). The mask uses the detached KL."""
+    kl = gaussian_kl(pe.mean, pe.log_std, mb.mean_old, mb.log_std_old)
+    keep = (kl.detach() <= eta).to(pe.ratio.dtype)
+    loss = ((kl - pe.ratio * adv_over_t) * keep).mean()
+    return loss, focops_stats(kl.detach(), keep)
 
 
 def focops_hand_loss(eta: float, inv_var_old: torch.Tensor) -> HandActorLoss:
