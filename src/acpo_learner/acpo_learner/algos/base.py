@@ -160,7 +160,8 @@ class HandActorLoss:
     """An actor loss that returns its own gradient in (logp, mean, log_std), so that the
     actor step runs without autograd: ``fn(mb, pe) -> HandGradient``, with ``pe`` holding
     plain tensors. An autograd loss builds a graph and runs the backward engine on every
-    minibatch, which is a tenth of a minibatch's time (``bench/RESULTS.md``)."""
+    minibatch: about a quarter of a minibatch's time (0.2 of FOCOPS's 0.77 ms,
+    ``bench/RESULTS.md``)."""
 
     fn: Callable[[Batch, PolicyEval], HandGradient]
 
