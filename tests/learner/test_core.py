@@ -168,6 +168,7 @@ def test_advantages_reward_standardized_cost_centered_only():
     assert stats["policy/behaviour_logp_gap"] < 1e-5  # acting and learning agree
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
 def test_record_rejects_malformed_transitions():
     algo = ACPO(ACPOConfig(total_steps=64, steps_per_epoch=64), 2, 1, 4, 1, 0)
     good = _step(4)
@@ -175,7 +176,16 @@ def test_record_rejects_malformed_transitions():
         algo.record(Transition(**{**good.__dict__, "cost": np.zeros((4, 2))}))
     with pytest.raises(ValueError, match="'reward' has non-finite"):
         algo.record(Transition(**{**good.__dict__, "reward": np.array([0, np.nan, 0, 0])}))
+    # Finite in float64 but beyond float32's range, the precision the buffer keeps.
+    with pytest.raises(ValueError, match="'next_obs' has non-finite"):
+        algo.record(Transition(**{**good.__dict__, "next_obs": np.full((4, 2), 1e39)}))
+    with pytest.raises(ValueError, match="'truncated' has non-finite"):
+        algo.record(Transition(**{**good.__dict__, "truncated": np.array([0, 0, np.nan, 0])}))
     assert algo.core.buffer.ptr == 0  # nothing was stored
+    assert algo.core.epoch_episodes == [] and algo.core.env_steps == 0
+    algo.record(good)
+    assert algo.core.buffer.ptr == 1
+    np.testing.assert_array_equal(algo.core.buffer.next_obs[0], good.next_obs)
 
 
 def test_single_constraint_guard_and_config_validation():

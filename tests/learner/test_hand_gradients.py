@@ -245,6 +245,32 @@ def test_hand_losses_give_the_reference_losses_value_statistics_and_gradient(nam
         assert [float(row_ref[keys_ref.index(f"p3o/active/{k}")]) for k in (0, 1)] == [1.0, 0.0]
 
 
+@pytest.mark.parametrize("name", ["acpo", "p3o"])
+def test_hand_losses_work_in_float64_like_their_reference_forms(name):
+    _, reference, hand = _hand_and_reference_losses(name, "none")
+    torch.manual_seed(7)
+    b, a = 9, 2
+    mb = Batch(
+        obs=torch.zeros(b, 1, dtype=torch.float64),
+        act=torch.zeros(b, a, dtype=torch.float64),
+        logp_old=torch.zeros(b, dtype=torch.float64),
+        adv_r=torch.randn(b, dtype=torch.float64),
+        adv_c=torch.randn(b, 2, dtype=torch.float64),
+        target_v=torch.zeros(b, 3, dtype=torch.float64),
+        mean_old=torch.zeros(b, a, dtype=torch.float64),
+        log_std_old=torch.zeros(a, dtype=torch.float64),
+    )
+    ratio = (1.0 + 0.3 * torch.randn(b, dtype=torch.float64)).requires_grad_()
+    logp = torch.log(ratio.detach())
+    pe = PolicyEval(logp, ratio, mb.mean_old, mb.log_std_old)
+    loss, _ = reference(mb, pe)
+    (g_ratio,) = torch.autograd.grad(loss, ratio)
+    value, _, g_logp, _, _ = hand(mb, pe._replace(ratio=ratio.detach()))
+    assert g_logp.dtype == torch.float64
+    torch.testing.assert_close(value, loss.detach())
+    torch.testing.assert_close(g_logp, g_ratio * ratio.detach())  # dL/dlogp = dL/dr * r
+
+
 @pytest.mark.parametrize("train_cost_critics", [True, False])
 def test_critic_gradient_matches_autograd_with_l2_and_untrained_heads(train_cost_critics):
     config = OnPolicyConfig(steps_per_epoch=8, critic_l2=0.01)

@@ -196,7 +196,10 @@ def clipped_surrogate_and_slope(
     :func:`pessimistic_cost_surrogate` (``adv (B, K)``), with its derivative in each ratio:
     dS/dr_t = A_t / B where the unclipped term is the one selected (ties included), 0 where
     the clipped one is; that is what autograd derives through min/max and clamp (a test
-    compares them). Returns ``(S, dS/dr)`` with dS/dr shaped like ``adv``."""
+    compares them). One exception, from rounding: a ratio within a float step outside the
+    clip range can give two products that round equal, and then gets slope A_t / B where
+    autograd splits it (A_t / 2B); about 1e-7 of float32 samples. Returns ``(S, dS/dr)`` with
+    dS/dr shaped like ``adv``."""
     r = ratio if adv.dim() == 1 else ratio.unsqueeze(-1)
     unclipped = r * adv
     clipped = torch.clamp(r, 1.0 - clip, 1.0 + clip) * adv

@@ -78,7 +78,7 @@ def p3o_loss_and_gradient(
     pessimistic = config.p3o_cost_clip == "pessimistic_max"
     s_cost, slope_c = cost_surrogate_and_slope(pe.ratio, mb.adv_c, config.clip, pessimistic)
     constraint = s_cost + config.p3o_offset_scale * offset
-    active = constraint > 0
+    active = (constraint > 0).to(constraint.dtype)
     penalty = config.kappa * torch.relu(constraint)
     g_ratio = slope_c @ (config.kappa * active) - slope_r
     stats = p3o_stats(s_r, s_cost, constraint, penalty)

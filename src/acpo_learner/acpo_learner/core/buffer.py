@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+BOOL = np.dtype(bool)
+
 
 @dataclass(frozen=True)
 class Transition:
@@ -128,8 +130,9 @@ class RolloutBuffer:
     def add(self, step: Transition) -> list[Episode]:
         """Store one vector step; return the episodes that finished with it.
 
-        Raises ``ValueError`` (and stores nothing) if a float field is not finite, including
-        a value beyond float32's range in a field stored as float32.
+        Raises ``ValueError`` if a float field (or a flag given as numbers) is not finite,
+        including a value beyond float32's range in a field stored as float32; the step is not
+        stored (its row, beyond the pointer, is overwritten by the next step).
         """
         if self.full:
             raise RuntimeError("rollout buffer is full; call update() before adding more")
@@ -144,6 +147,10 @@ class RolloutBuffer:
             for name in ("obs", "next_obs", "action", "logp", "reward", "cost"):
                 if not np.isfinite(getattr(self, name)[t]).all():
                     raise ValueError(f"transition field {name!r} has non-finite values")
+        for name in ("terminated", "truncated"):
+            flags = getattr(step, name)
+            if getattr(flags, "dtype", None) != BOOL and not np.isfinite(flags).all():
+                raise ValueError(f"transition field {name!r} has non-finite values")
         self.terminated[t] = step.terminated
         self.truncated[t] = step.truncated
         self.ptr += 1
