@@ -218,6 +218,17 @@ def plain_surrogate_and_slope(
     return (ratio.unsqueeze(-1) * adv_c).mean(0), adv_c / adv_c.shape[0]
 
 
+def clipped_surrogate_hand_loss(clip: float, name: str) -> HandActorLoss:
+    """−S(θ; B) on ``mb.adv_r`` with its gradient, its value logged as ``name``: PPO's loss
+    on Â, and PPO-Lag's and CPPOPID's on the combined Â^L that rides in that slot."""
+
+    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
+        surrogate, slope = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, clip)
+        return -surrogate, {name: surrogate}, -slope * pe.ratio, None, None
+
+    return HandActorLoss(loss)
+
+
 def cost_surrogate_and_slope(
     ratio: torch.Tensor, adv_c: torch.Tensor, clip: float, pessimistic: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -510,22 +521,14 @@ class OnPolicyCore:
                 ratio = torch.exp(logp - mb.logp_old)
                 pe = PolicyEval(logp, ratio, outputs[-1], log_std_param.detach())
                 loss, loss_stats, g_logp, g_mean_direct, g_log_std_direct = actor_loss(mb, pe)
-                if cfg.entropy_coef:  # d entropy / d log_std = 1 per dimension
-                    loss = loss - cfg.entropy_coef * gaussian_entropy(pe.log_std)
-                    g_log_std_direct = (
-                        g_log_std_direct - cfg.entropy_coef
-                        if g_log_std_direct is not None
-                        else torch.full_like(pe.log_std, -cfg.entropy_coef)
-                    )
         else:
             mean = outputs[-1].requires_grad_()
             log_std = log_std_param.detach().requires_grad_()
             logp.requires_grad_()
             ratio = torch.exp(logp - mb.logp_old)
             loss, loss_stats = actor_loss(mb, PolicyEval(logp, ratio, mean, log_std))
-            if cfg.entropy_coef:
-                loss = loss - cfg.entropy_coef * gaussian_entropy(log_std)
             loss.backward()
+            loss = loss.detach()
             g_logp, g_mean_direct, g_log_std_direct = logp.grad, mean.grad, log_std.grad
         with torch.no_grad():
             if g_logp is None:
@@ -539,6 +542,9 @@ class OnPolicyCore:
             g_log_std -= g_logp.sum()
             if g_log_std_direct is not None:
                 g_log_std += g_log_std_direct
+            if cfg.entropy_coef:  # the bonus: d entropy / d log_std = 1 per dimension
+                loss = loss - cfg.entropy_coef * gaussian_entropy(log_std_param)
+                g_log_std -= cfg.entropy_coef
             net.backward_into(outputs, g_mean)
             return torch.stack([*loss_stats.values(), loss]), [*loss_stats, "loss/policy"]
 

@@ -19,11 +19,10 @@ from acpo_learner.algos.base import (
     Algorithm,
     Batch,
     HandActorLoss,
-    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
-    clipped_surrogate_and_slope,
+    clipped_surrogate_hand_loss,
 )
 
 
@@ -42,12 +41,7 @@ def ppo_actor_loss(
 
 def ppo_hand_loss(clip: float) -> HandActorLoss:
     """:func:`ppo_actor_loss` with its gradient (what the update runs)."""
-
-    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
-        s_r, slope = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, clip)
-        return -s_r, {"ppo/reward_surrogate": s_r}, -slope * pe.ratio, None, None
-
-    return HandActorLoss(loss)
+    return clipped_surrogate_hand_loss(clip, "ppo/reward_surrogate")
 
 
 class PPO(Algorithm):

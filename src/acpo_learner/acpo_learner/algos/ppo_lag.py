@@ -23,11 +23,10 @@ from acpo_learner.algos.base import (
     Algorithm,
     Batch,
     HandActorLoss,
-    HandGradient,
     OnPolicyConfig,
     PolicyEval,
     clipped_reward_surrogate,
-    clipped_surrogate_and_slope,
+    clipped_surrogate_hand_loss,
     suffix,
 )
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
@@ -69,12 +68,7 @@ def clipped_advantage_loss(
 def clipped_advantage_hand_loss(clip: float) -> HandActorLoss:
     """:func:`clipped_advantage_loss` on ``mb.adv_r`` with its gradient, for the batch of
     :func:`with_combined_advantage` (what PPO-Lag's and CPPOPID's updates run)."""
-
-    def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
-        surrogate, slope = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, clip)
-        return -surrogate, {"lagrange/surrogate": surrogate}, -slope * pe.ratio, None, None
-
-    return HandActorLoss(loss)
+    return clipped_surrogate_hand_loss(clip, "lagrange/surrogate")
 
 
 def with_combined_advantage(batch: Batch, lam: torch.Tensor) -> Batch:
