@@ -11,6 +11,7 @@ from acpo_learner.algos.acpo import (
     ADMMState,
     acpo_actor_loss,
     admm_step,
+    proximal_term,
     sigma_at,
     xi_branch,
     xi_star,
@@ -181,3 +182,27 @@ def test_pessimistic_cost_clip_gradient():
         ratio = torch.tensor([r0], requires_grad=True)
         (g,) = torch.autograd.grad(pessimistic_cost_surrogate(ratio, adv, 0.2).sum(), ratio)
         assert (g.abs() > 0).item() is flows
+
+
+@pytest.mark.parametrize("sigma", [0.5, 5.0])
+def test_exact_slack_term_is_the_minimum_over_the_slack(sigma):
+    """policy_slack='exact': Φ(u) = min_ξ σ max(0, −ξ) + ρ/2 (u + ξ)² (checked on a fine grid
+    of ξ) and its slope is w = clip(ρu, 0, σ), never negative, at most σ."""
+    rho = 0.1
+    u = torch.linspace(-120.0, 120.0, 49, dtype=torch.float64)
+    value, w = proximal_term(u, rho, sigma, exact=True)
+    xi = torch.linspace(-300.0, 300.0, 600_001, dtype=torch.float64)
+    for ui, vi in zip(u, value, strict=True):
+        brute = (sigma * torch.clamp(-xi, min=0.0) + 0.5 * rho * (ui + xi) ** 2).min()
+        assert float(vi) == pytest.approx(float(brute), abs=1e-6)
+    torch.testing.assert_close(w, torch.clamp(rho * u, 0.0, sigma))
+    u_grad = u.clone().requires_grad_()
+    (slope,) = torch.autograd.grad(proximal_term(u_grad, rho, sigma, True)[0].sum(), u_grad)
+    torch.testing.assert_close(slope, w)
+
+
+def test_fixed_slack_term_is_the_admm_square():
+    u = torch.tensor([-3.0, 0.5, 40.0])
+    value, w = proximal_term(u, 0.1, 5.0, exact=False)
+    torch.testing.assert_close(value, 0.05 * u * u)
+    torch.testing.assert_close(w, 0.1 * u)

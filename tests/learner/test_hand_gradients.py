@@ -199,10 +199,15 @@ def _hand_and_reference_losses(name: str, cost_clip: str):
     if name == "ppo_lag":  # (and CPPOPID): the combined advantage rides in adv_r
         reference = lambda mb, pe: clipped_advantage_loss(pe, mb.adv_r, 0.2)  # noqa: E731
         return PPOLagConfig(), reference, clipped_advantage_hand_loss(0.2)
-    if name == "acpo":
-        cfg = ACPOConfig(cost_clip=cost_clip, rho=0.3)
-        reference = lambda mb, pe: acpo_actor_loss(mb, pe, cfg, shift)  # noqa: E731
-        hand = HandActorLoss(lambda mb, pe: acpo_loss_and_gradient(mb, pe, cfg, shift))
+    if name.startswith("acpo"):
+        # "acpo_exact_<sigma>": the jointly minimised slack; with rho 0.3 and these shifts,
+        # sigma 0.2 puts constraint 0 in the quadratic band and sigma 0.12 at the cap
+        # (constraint 1 is in the zero band for both).
+        exact = name.startswith("acpo_exact")
+        sigma = float(name.rsplit("_", 1)[1]) if exact else 0.0
+        cfg = ACPOConfig(cost_clip=cost_clip, rho=0.3, policy_slack="exact" if exact else "fixed")
+        reference = lambda mb, pe: acpo_actor_loss(mb, pe, cfg, shift, sigma)  # noqa: E731
+        hand = HandActorLoss(lambda mb, pe: acpo_loss_and_gradient(mb, pe, cfg, shift, sigma))
         return cfg, reference, hand
     cfg = P3OConfig(p3o_cost_clip=cost_clip, kappa=1.5)
     reference = lambda mb, pe: p3o_actor_loss(mb, pe, cfg, offset)  # noqa: E731
@@ -216,6 +221,9 @@ def _hand_and_reference_losses(name: str, cost_clip: str):
         ("ppo_lag", ""),
         ("acpo", "pessimistic_max"),
         ("acpo", "none"),
+        ("acpo_exact_0.2", "pessimistic_max"),
+        ("acpo_exact_0.12", "pessimistic_max"),
+        ("acpo_exact_0.2", "none"),
         ("p3o", "pessimistic_max"),
         ("p3o", "none"),
     ],

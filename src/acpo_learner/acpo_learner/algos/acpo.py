@@ -63,7 +63,13 @@ class ACPOConfig(OnPolicyConfig):
     xi_init: str = option(
         "neg_residual",
         "slack on the first ADMM step",
-        choices=("neg_residual", "zero", "neg_residual_clip"),
+        choices=("neg_residual", "zero", "neg_residual_clip", "xi_star"),
+    )
+    policy_slack: str = option(
+        "fixed",
+        "slack in the policy step: 'fixed' (ADMM: the last ADMM step's xi) or 'exact' "
+        "(minimised jointly in closed form: w = clip(lambda + rho L_c, 0, sigma))",
+        choices=("fixed", "exact"),
     )
     admm_update: str = option(
         "per_epoch",
@@ -133,6 +139,8 @@ def admm_step(
             xi = -residual
         elif config.xi_init == "neg_residual_clip":
             xi = np.minimum(-residual, 0.0)
+        elif config.xi_init == "xi_star":
+            xi = xi_star(residual, state.lam, config.rho, sigma)
         else:
             xi = np.zeros_like(residual)
     target = xi_star(residual, state.lam, config.rho, sigma)
@@ -150,14 +158,39 @@ def admm_step(
     return ADMMState(xi=xi, lam=lam, initialized=True), info
 
 
+def proximal_term(
+    u: torch.Tensor, rho: float, sigma: float, exact: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The constraint part of Loss_ACPO per constraint and its slope in L_c, ``(K,) -> (K,)``.
+
+    ``u = L_c(θ; B) + λ/ρ`` (+ ξ for the fixed slack). Fixed slack (the ADMM policy step,
+    §2.2): ρ/2 u², slope w = ρu. Exact slack: ξ minimised jointly with θ, i.e.
+    Φ(u) = min_ξ σ max(0, −ξ) + ρ/2 (u + ξ)², which in closed form (eq. 96 substituted) is
+    0 for u ≤ 0, ρ/2 u² for 0 ≤ ρu ≤ σ and σu − σ²/(2ρ) above, with slope
+    w = clip(λ + ρ L_c, 0, σ): a multiplier that never pushes the cost up and saturates at the
+    exact penalty σ. Differentiable (the reference form); ``w`` is what the hand form uses.
+    """
+    if not exact:
+        return 0.5 * rho * (u * u), rho * u
+    ru = rho * u
+    value = torch.where(
+        ru <= 0.0,
+        torch.zeros_like(u),
+        torch.where(ru <= sigma, 0.5 * rho * (u * u), sigma * u - 0.5 * sigma * sigma / rho),
+    )
+    return value, torch.clamp(ru.detach(), 0.0, sigma)
+
+
 def acpo_actor_loss(
     mb: Batch,
     pe: PolicyEval,
     config: ACPOConfig,
     shift: torch.Tensor,
+    sigma: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Loss_ACPO on a minibatch (§2.2); ``shift`` (K,) = Ĵ_c − b + ξ + λ/ρ, the constant
-    part of the squared term, computed once per policy loop by :func:`proximal_shift`."""
+    """Loss_ACPO on a minibatch (§2.2); ``shift`` (K,) = Ĵ_c − b + ξ + λ/ρ (ξ left out for
+    ``policy_slack='exact'``), the constant part of the squared term, computed once per policy
+    loop by :func:`proximal_shift`; ``sigma`` the exact penalty (used by the exact slack)."""
     kappa, rho = config.surrogate_scale, config.rho
     s_r = clipped_reward_surrogate(pe.ratio, mb.adv_r, config.clip)
     if config.cost_clip == "pessimistic_max":
@@ -165,32 +198,43 @@ def acpo_actor_loss(
     else:
         s_c = plain_cost_surrogate(pe.ratio, mb.adv_c)
     u = kappa * s_c + shift  # = L_c(θ; B) + ξ + λ/ρ
-    proximal = (0.5 * rho * (u * u)).sum()
+    value, w = proximal_term(u, rho, sigma, config.policy_slack == "exact")
+    proximal = value.sum()
     loss = proximal - kappa * s_r
-    return loss, {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.detach()}
+    stats = {"acpo/reward_surrogate": s_r.detach(), "acpo/proximal": proximal.detach()}
+    return loss, {**stats, **w_policy_stats(w.detach())}
 
 
 def acpo_loss_and_gradient(
-    mb: Batch, pe: PolicyEval, config: ACPOConfig, shift: torch.Tensor
+    mb: Batch, pe: PolicyEval, config: ACPOConfig, shift: torch.Tensor, sigma: float = 0.0
 ) -> HandGradient:
     """:func:`acpo_actor_loss` with its gradient (what the update runs):
-    dL/dr_t = κ (ρ Σ_k u_k dS_c,k/dr_t − dS_r/dr_t), u = κ S_c + shift."""
+    dL/dr_t = κ (Σ_k w_k dS_c,k/dr_t − dS_r/dr_t), w the slope of :func:`proximal_term`."""
     kappa, rho = config.surrogate_scale, config.rho
     s_r, slope_r = clipped_surrogate_and_slope(pe.ratio, mb.adv_r, config.clip)
     pessimistic = config.cost_clip == "pessimistic_max"
     s_c, slope_c = cost_surrogate_and_slope(pe.ratio, mb.adv_c, config.clip, pessimistic)
     u = kappa * s_c + shift
-    proximal = (0.5 * rho * (u * u)).sum()
-    g_ratio = slope_c @ (kappa * rho * u) - kappa * slope_r
-    stats = {"acpo/reward_surrogate": s_r, "acpo/proximal": proximal}
+    value, w = proximal_term(u, rho, sigma, config.policy_slack == "exact")
+    proximal = value.sum()
+    g_ratio = slope_c @ (kappa * w) - kappa * slope_r
+    stats = {"acpo/reward_surrogate": s_r, "acpo/proximal": proximal, **w_policy_stats(w)}
     return proximal - kappa * s_r, stats, g_ratio * pe.ratio, None, None
 
 
+def w_policy_stats(w: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The multiplier each minibatch's policy step used (the loop logs its mean)."""
+    k = w.shape[0]
+    return {f"acpo/w_policy{suffix(i, k)}": w[i] for i in range(k)}
+
+
 def proximal_shift(
-    offset: np.ndarray, xi: np.ndarray, lam: np.ndarray, rho: float
+    offset: np.ndarray, xi: np.ndarray, lam: np.ndarray, rho: float, exact: bool = False
 ) -> torch.Tensor:
-    """The constant ``Ĵ_c − b + ξ + λ/ρ`` (K,) inside the squared term of Loss_ACPO."""
-    return torch.as_tensor(np.asarray(offset) + xi + lam / rho, dtype=torch.float32)
+    """The constant ``Ĵ_c − b + ξ + λ/ρ`` (K,) inside the squared term of Loss_ACPO; without
+    ξ when the slack is minimised jointly (``policy_slack='exact'``)."""
+    slack = 0.0 if exact else xi
+    return torch.as_tensor(np.asarray(offset) + slack + lam / rho, dtype=torch.float32)
 
 
 class ACPO(Algorithm):
@@ -238,8 +282,10 @@ class ACPO(Algorithm):
         def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
             if shift.get("state") is not self.admm:
                 shift["state"] = self.admm
-                shift["value"] = proximal_shift(offset, self.admm.xi, self.admm.lam, cfg.rho)
-            return acpo_loss_and_gradient(mb, pe, cfg, shift["value"])
+                shift["value"] = proximal_shift(
+                    offset, self.admm.xi, self.admm.lam, cfg.rho, cfg.policy_slack == "exact"
+                )
+            return acpo_loss_and_gradient(mb, pe, cfg, shift["value"], sigma)
 
         per_pass = cfg.admm_update == "per_pass"
         stats.update(
