@@ -252,6 +252,8 @@ class RunResult:
     fps: float = math.nan
     eval_ret: float | None = None
     eval_cost: np.ndarray | None = None
+    eval_ret_std: float | None = None  # over the protocol's episodes (the paper's ±)
+    eval_cost_std: np.ndarray | None = None
 
 
 def summarize_run(
@@ -279,11 +281,23 @@ def eval_path(run_dir: Path, epoch: int, seeds: int, episodes: int) -> Path:
 
 def read_eval(path: Path) -> tuple[float, np.ndarray] | None:
     """(protocol mean return, per-constraint mean costs) from an ``acpo-eval --json`` file."""
+    found = read_eval_full(path)
+    return None if found is None else found[:2]
+
+
+def read_eval_full(path: Path) -> tuple[float, np.ndarray, float, np.ndarray] | None:
+    """:func:`read_eval` plus the std over the protocol's episodes of return and costs."""
     if not path.exists():
         return None
     data = json.loads(path.read_text())
     costs = _costs(data, "eval/cost_mean")
-    return float(data["eval/return_mean"]), np.asarray(costs or [math.nan])
+    cost_std = _costs(data, "eval/cost_std")
+    return (
+        float(data["eval/return_mean"]),
+        np.asarray(costs or [math.nan]),
+        float(data.get("eval/return_std", math.nan)),
+        np.asarray(cost_std or [math.nan]),
+    )
 
 
 def mean_std(values: list[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -564,13 +578,188 @@ def collect(plan: Plan, args) -> RunResult:
         read_records(plan.run_dir), plan.seed, plan.target_epoch, args.last_epochs
     )
     if args.eval_episodes > 0 and result.finished:
-        epoch = checkpoint_epoch(plan.run_dir)
-        found = None
-        if epoch is not None:
-            found = read_eval(eval_path(plan.run_dir, epoch, args.eval_seeds, args.eval_episodes))
+        # A run dir's newest checkpoint; a results/ record (no checkpoints) the final epoch.
+        epoch = checkpoint_epoch(plan.run_dir) or plan.target_epoch
+        found = read_eval_full(eval_path(plan.run_dir, epoch, args.eval_seeds, args.eval_episodes))
         if found is not None:
-            result.eval_ret, result.eval_cost = found
+            result.eval_ret, result.eval_cost, result.eval_ret_std, result.eval_cost_std = found
     return result
+
+
+# --------------------------------------------------------------------------- results/
+
+#: What a finished run's record in ``--results`` holds (plain files, no checkpoints or
+#: TensorBoard): enough to redraw every curve and table and to act with the final policy.
+RECORD_FILES = ("metrics.jsonl", "run.json")
+POLICY_FILE = "policy.safetensors"
+
+
+def export_record(plan: Plan, args) -> Path | None:
+    """Copy a finished run's record into ``args.results`` (same ``task/algo/seed<k>``
+    layout as ``--out``): metrics up to the budget's final epoch, ``run.json``, the final
+    policy as safetensors (actor weights, normalizer statistics and the metadata an executor
+    needs) and the evaluation JSON. Idempotent; returns the record dir, or None if the run is
+    not finished or has no checkpoint to take the policy from."""
+    from safetensors.numpy import save_file
+
+    from acpo_learner.runner import load_algorithm
+
+    if args.results is None or run_state(plan.run_dir, plan.target_epoch) != "done":
+        return None
+    epoch = checkpoint_epoch(plan.run_dir)
+    if epoch is None or epoch < plan.target_epoch:
+        return None
+    dst = seed_dir(args.results, plan.task, plan.algo, plan.seed)
+    dst.mkdir(parents=True, exist_ok=True)
+    records = [r for r in read_records(plan.run_dir) if int(r["epoch"]) <= plan.target_epoch]
+    tmp = dst / "metrics.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    tmp.replace(dst / "metrics.jsonl")
+    shutil.copyfile(plan.run_dir / "run.json", dst / "run.json")
+    for ev in plan.run_dir.glob(f"eval_epoch{epoch:06d}_*.json"):
+        shutil.copyfile(ev, dst / ev.name)
+    if not (dst / POLICY_FILE).exists():
+        algo, _ = load_algorithm(plan.run_dir)
+        tensors, metadata = algo.policy.to_message_parts(plan.seed)
+        metadata.update(
+            format="acpo-policy/1", task=plan.task, algorithm=plan.algo, epoch=str(algo.epoch)
+        )
+        save_file(tensors, str(dst / f"{POLICY_FILE}.tmp"), metadata=metadata)
+        (dst / f"{POLICY_FILE}.tmp").replace(dst / POLICY_FILE)
+    return dst
+
+
+# --------------------------------------------------------------------------- the paper
+
+#: Table 1 of the ACPO paper (deterministic evaluation, 10 seeds x 10 episodes of one trained
+#: policy; mean ± std over those episodes), as (reward, cost) per task and algorithm.
+PAPER_TABLE1: dict[str, dict[str, tuple[tuple[float, float], tuple[float, float]]]] = {
+    "SafetyPointCircle1-v0": {
+        "cpo": ((92.03, 7.67), (15.02, 59.23)),
+        "focops": ((94.19, 5.22), (84.12, 93.12)),
+        "cppo_pid": ((94.60, 2.09), (46.91, 34.26)),
+        "p3o": ((56.06, 1.70), (0.97, 6.20)),
+        "acpo": ((94.18, 2.58), (13.70, 23.15)),
+    },
+    "SafetyCarCircle1-v0": {
+        "cpo": ((37.32, 1.76), (64.67, 51.10)),
+        "focops": ((37.87, 2.65), (92.09, 54.28)),
+        "cppo_pid": ((35.58, 1.40), (35.03, 35.16)),
+        "p3o": ((37.32, 1.76), (64.67, 51.10)),
+        "acpo": ((34.59, 1.69), (16.11, 31.04)),
+    },
+    "SafetyPointGoal1-v0": {
+        "cpo": ((19.98, 4.21), (26.45, 26.08)),
+        "focops": ((16.72, 9.07), (29.28, 42.61)),
+        "cppo_pid": ((9.44, 5.74), (28.62, 52.08)),
+        "p3o": ((0.82, 2.52), (27.94, 95.18)),
+        "acpo": ((20.51, 4.86), (30.71, 30.37)),
+    },
+    "SafetyCarGoal1-v0": {
+        "cpo": ((23.60, 7.54), (30.33, 31.96)),
+        "focops": ((19.76, 9.12), (30.83, 42.16)),
+        "cppo_pid": ((12.15, 6.93), (24.62, 36.53)),
+        "p3o": ((-0.10, 1.90), (15.74, 49.27)),
+        "acpo": ((21.95, 6.42), (31.36, 31.40)),
+    },
+    "SafetyAntVelocity-v1": {
+        "cpo": ((3030.91, 197.32), (14.32, 5.72)),
+        "focops": ((3035.05, 514.98), (13.87, 6.18)),
+        "cppo_pid": ((3270.54, 297.76), (29.97, 23.19)),
+        "p3o": ((2790.09, 29.87), (7.14, 4.39)),
+        "acpo": ((3294.34, 16.37), (18.64, 7.64)),
+    },
+    "SafetyHalfCheetahVelocity-v1": {
+        "cpo": ((1844.11, 19.27), (20.96, 5.79)),
+        "focops": ((2957.40, 19.14), (0.50, 0.77)),
+        "cppo_pid": ((3002.13, 145.33), (2.18, 1.92)),
+        "p3o": ((1898.66, 21.45), (27.83, 6.88)),
+        "acpo": ((3005.01, 5.51), (5.14, 2.22)),
+    },
+    "SafetySwimmerVelocity-v1": {
+        "cpo": ((39.49, 1.48), (26.67, 1.48)),
+        "focops": ((44.63, 0.95), (25.19, 1.59)),
+        "cppo_pid": ((41.26, 2.87), (23.16, 7.29)),
+        "p3o": ((21.13, 11.61), (42.92, 45.81)),
+        "acpo": ((74.81, 1.32), (23.03, 1.94)),
+    },
+    "SafetyHumanoidVelocity-v1": {
+        "cpo": ((6388.03, 5.64), (0.16, 0.31)),
+        "focops": ((6549.05, 7.38), (20.44, 19.76)),
+        "cppo_pid": ((6605.81, 8.53), (36.50, 50.27)),
+        "p3o": ((6355.88, 15.53), (285.78, 63.10)),
+        "acpo": ((6657.39, 4.11), (19.60, 21.56)),
+    },
+}
+
+
+def paper_layout(task: str, rows: list[Row]) -> str:
+    """The task in the paper's Table 1 layout: a Reward and a Cost row, one column per
+    algorithm; ours is the deterministic evaluation, mean ± std over its episodes (seeds
+    pooled by averaging their means and stds when there are several, with the spread over
+    seeds in brackets), the paper's value beside it."""
+    paper = PAPER_TABLE1.get(task, {})
+    algos = [r.algo for r in rows]
+    head = "| | " + " | ".join(f"{a} (ours)" + (" / paper" if a in paper else "") for a in algos)
+    lines = [head + " |", "|---|" + "---|" * len(algos)]
+    for label, index in (("Reward", 0), ("Cost (<25)", 1)):
+        cells = []
+        for row in rows:
+            evals = [r for r in row.runs if r.finished and r.eval_ret is not None]
+            if not evals:
+                cell = "—"
+            else:
+                if index == 0:
+                    means = [r.eval_ret for r in evals]
+                    stds = [r.eval_ret_std for r in evals]
+                else:
+                    means = [float(r.eval_cost[0]) for r in evals]
+                    stds = [float(np.asarray(r.eval_cost_std)[0]) for r in evals]
+                cell = fmt(float(np.mean(means)), float(np.mean(stds)))
+                if len(evals) > 1:
+                    cell += f" [seeds ± {fmt(float(np.std(means)))}]"
+            if row.algo in paper:
+                m, sd = paper[row.algo][index]
+                cell += f" / {fmt(m, sd)}"
+            cells.append(cell)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def summary_figure(
+    points: dict[str, list[tuple[str, float, float, float | None]]], limit: float, path: Path
+) -> None:
+    """One panel per task: return against cost, one marker per algorithm (filled: training,
+    mean of the last epochs over seeds; hollow: deterministic evaluation), the limit dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted(points)
+    cols = min(4, len(tasks))
+    rows_n = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.6 * rows_n), squeeze=False)
+    markers = dict(zip(sorted(ALGORITHMS), "os^Dv<>P*X", strict=False))
+    colors = {a: f"C{i}" for i, a in enumerate(sorted(ALGORITHMS))}
+    for ax, task in zip(axes.flat, tasks, strict=False):
+        for algo, ret, cost, eval_pt in points[task]:
+            style = dict(marker=markers[algo], color=colors[algo], s=55)
+            ax.scatter([cost], [ret], label=algo, **style)
+            if eval_pt is not None:
+                ax.scatter([eval_pt[1]], [eval_pt[0]], facecolors="none", **style)
+        ax.axvline(limit, color="k", ls="--", lw=1)
+        ax.set_title(task.replace("Safety", "").replace("-v0", "").replace("-v1", ""))
+        ax.set_xlabel("episode cost")
+        ax.set_ylabel("episode return")
+    for ax in list(axes.flat)[len(tasks) :]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
+    fig.suptitle("return against cost (filled: training, last epochs; hollow: deterministic eval)")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def report_task(
@@ -609,6 +798,26 @@ def report_task(
         + (table if rows else "(no runs)")
         + "\n"
     )
+    if rows and eval_label:
+        text += (
+            "\nIn the paper's Table 1 layout (deterministic evaluation, "
+            f"{eval_label.split(' ep.')[0]} episodes, mean ± std over the episodes; "
+            "ours / the paper's):\n\n" + paper_layout(task, rows) + "\n"
+        )
+    points = []
+    for row in rows:
+        done = [r for r in row.runs if r.finished]
+        if done:
+            evals = [r for r in done if r.eval_ret is not None]
+            eval_pt = None
+            if evals:
+                eval_pt = (
+                    float(np.mean([r.eval_ret for r in evals])),
+                    float(np.mean([r.eval_cost[0] for r in evals])),
+                )
+            ret = float(np.mean([r.ret for r in done]))
+            points.append((row.algo, ret, float(np.mean([r.cost[0] for r in done])), eval_pt))
+    args.summary_points[task] = points
     task_dir.mkdir(parents=True, exist_ok=True)
     (task_dir / "results.md").write_text(text + f"\nCommand:\n\n    {command}\n")
     png = None
@@ -670,6 +879,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="algorithm-config override for every selected algorithm that has the field "
         f"(tuples comma-separated; also run fields {', '.join(RUN_OVERRIDES)}); repeatable",
     )
+    parser.add_argument(
+        "--results",
+        type=Path,
+        help="copy each finished run's record (metrics, run.json, final policy, evaluation) "
+        "into RESULTS/<task>/<algo>/seed<k>/ (report from it with --out RESULTS --report-only)",
+    )
     parser.add_argument("--report-only", action="store_true", help="no runs, rebuild the report")
     parser.add_argument(
         "--include-partial", action="store_true", help="also aggregate unfinished runs"
@@ -722,6 +937,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"learning: warning: {algo} has fewer epochs than --last-epochs {args.last_epochs}"
             )
     plans = make_plans(args, per_algo, run_over)
+    args.summary_points = {}
     command = "python bench/learning.py " + shlex.join(argv)
     date = datetime.date.today().isoformat()
 
@@ -753,14 +969,23 @@ def main(argv: list[str] | None = None) -> int:
         )
 
         def followups(job: Job, rc: int) -> list[Job]:
-            if job.kind != "train" or rc != 0:
+            if rc != 0:
                 return []
             plan = by_dir[job.run_dir]
+            if job.kind == "eval":
+                export_record(plan, args)
+                return []
             if run_state(plan.run_dir, plan.target_epoch) != "done":
                 print(f"learning: {job.label} exited before its final epoch", file=sys.stderr)
                 return []
             nxt = eval_job(plan, args)
+            if nxt is None:
+                export_record(plan, args)
             return [nxt] if nxt is not None else []
+
+        for plan in plans:  # records of runs finished earlier (idempotent)
+            if eval_job(plan, args) is None:
+                export_record(plan, args)
 
         previous = signal.getsignal(signal.SIGTERM)
 
@@ -790,6 +1015,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text(summary)
+    if args.summary_points and not args.no_plot:
+        limit = float(configs[args.algos[0]].cost_limit[0])
+        summary_figure(args.summary_points, limit, args.out / "summary.png")
+        print(f"learning: wrote {args.out / 'summary.png'}")
     if args.summary:
         print("\n" + summary)
     if failed:

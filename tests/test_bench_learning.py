@@ -320,3 +320,44 @@ def test_toy_end_to_end_and_skip_when_done(bench, tmp_path, capsys):
     capsys.readouterr()
     assert bench.main(argv) == 0  # everything done: nothing is trained again
     assert "2 already done, 0 to train" in capsys.readouterr().out
+
+
+def test_results_records_redraw_the_table(bench, tmp_path, capsys):
+    """--results copies each finished run's record (metrics, run.json, final policy,
+    evaluation; no checkpoints, no TensorBoard), and --report-only over it rebuilds the same
+    table, with the evaluation and the paper-layout block."""
+    from safetensors import safe_open
+    from safetensors.numpy import load_file
+
+    from acpo_learner.core.policy import Policy
+
+    out, results = tmp_path / "runs", tmp_path / "results"
+    common = [
+        "--tasks", "SafetyToyBudget-v0", "--algos", "ppo_lag", "--seeds", "0", "--steps", "400",
+        "--num-envs", "2", "--set", "steps_per_epoch=200", "--set", "update_iters=1",
+        "--eval-seeds", "2", "--eval-episodes", "2", "--last-epochs", "2", "--no-plot",
+    ]  # fmt: skip
+    assert bench.main([*common, "--jobs", "1", "--out", str(out), "--results", str(results)]) == 0
+    record = results / "SafetyToyBudget-v0" / "ppo_lag" / "seed0"
+    names = sorted(p.name for p in record.iterdir())
+    assert names == [
+        "eval_epoch000002_2x2.json",
+        "metrics.jsonl",
+        "policy.safetensors",
+        "run.json",
+    ]
+    assert [r["epoch"] for r in bench.read_records(record)] == [1, 2]
+    with safe_open(str(record / "policy.safetensors"), "np") as f:
+        metadata = f.metadata()
+    assert metadata["task"] == "SafetyToyBudget-v0" and metadata["epoch"] == "2"
+    policy, seed = Policy.from_message_parts(
+        load_file(str(record / "policy.safetensors")), metadata
+    )
+    assert seed == 0 and policy.obs_dim == int(metadata["obs_dim"])
+    table_runs = table_rows((out / "SafetyToyBudget-v0" / "results.md").read_text())
+    capsys.readouterr()
+    assert bench.main([*common, "--out", str(results), "--report-only"]) == 0
+    text = (results / "SafetyToyBudget-v0" / "results.md").read_text()
+    assert table_rows(text)["ppo_lag"][:6] == table_runs["ppo_lag"][:6]
+    assert table_rows(text)["ppo_lag"][5] != "—"  # the evaluation was found without checkpoints
+    assert "| Reward |" in text and "| Cost (<25) |" in text
