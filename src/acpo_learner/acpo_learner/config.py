@@ -4,13 +4,16 @@ Every field is declared with :func:`option`, which stores its help text and opti
 choices/range in the field metadata; :func:`add_arguments` turns a dataclass into argparse flags
 and :func:`from_arguments` builds the frozen config back, so every field is reachable from the
 command line with its documentation. Values are restricted to types a ROS parameter can hold
-(bool, int, float, str, lists of them); no ``None``.
+(bool, int, float, str, lists of them); no ``None``. :func:`validate` (every config's
+``__post_init__``) refuses NaN and infinities in any numeric field, so no entry path (flags,
+ROS parameters, YAML, :func:`from_dict`) can build a config with one.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -34,21 +37,30 @@ def option(
     return dataclasses.field(default=default, metadata=metadata)
 
 
+class ConfigError(ValueError):
+    """A configuration value (or combination of values) that cannot be used."""
+
+
 def validate(config: Any) -> None:
-    """Check choices and ranges declared with :func:`option`; raise ``ValueError`` on failure."""
+    """Check choices and ranges declared with :func:`option`, and that every number is finite
+    (NaN passes every ``<``/``>`` range check); raise :class:`ConfigError` on failure."""
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         meta = f.metadata
         if meta.get("choices") and value not in meta["choices"]:
-            raise ValueError(f"{f.name}={value!r} is not one of {meta['choices']}")
+            raise ConfigError(f"{f.name}={value!r} is not one of {meta['choices']}")
         values = value if isinstance(value, tuple) else (value,)
         for v in values:
             if isinstance(v, bool) or not isinstance(v, int | float):
                 continue
+            if isinstance(v, float) and not math.isfinite(v):
+                if isinstance(value, tuple):
+                    raise ConfigError(f"{f.name}={value!r}: {v!r} is not a finite number")
+                raise ConfigError(f"{f.name}={value!r} is not a finite number")
             if meta.get("low") is not None and v < meta["low"]:
-                raise ValueError(f"{f.name}={value!r} is below its minimum {meta['low']}")
+                raise ConfigError(f"{f.name}={value!r} is below its minimum {meta['low']}")
             if meta.get("high") is not None and v > meta["high"]:
-                raise ValueError(f"{f.name}={value!r} is above its maximum {meta['high']}")
+                raise ConfigError(f"{f.name}={value!r} is above its maximum {meta['high']}")
 
 
 def _field_type(cls: type, f: dataclasses.Field) -> Any:
@@ -112,5 +124,5 @@ def from_dict(cls: type[T], values: dict[str, Any]) -> T:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(values) - names
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        raise ConfigError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})

@@ -5,11 +5,16 @@ A field's metadata (``help``, ``low``, ``high``, ``choices``, as written by the 
 floating-point range enforced by ROS on every set, and the allowed choices in
 ``additional_constraints``. Fields are declared read-only by default: a change needs a restart
 (reconfigure through the lifecycle), which is what ``ros2 param set`` then reports.
+
+Bad values are ``ValueError``: a start-up value ROS refuses (out of range, wrong type) from
+:func:`declare`, and from :func:`read` NaN or an infinity (in scalars and arrays alike, ranged
+or not) or whatever the dataclass's own validation refuses.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import typing
 from typing import Any, TypeVar
@@ -20,6 +25,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
 T = TypeVar("T")
 
@@ -88,7 +94,11 @@ def declare(node: Any, cls: type, read_only: bool = True, exclude: tuple[str, ..
     for f in dataclasses.fields(cls):
         if f.name in exclude or node.has_parameter(f.name):
             continue
-        node.declare_parameter(f.name, _ros_value(_default(f)), _descriptor(cls, f, read_only))
+        try:
+            node.declare_parameter(f.name, _ros_value(_default(f)), _descriptor(cls, f, read_only))
+        except (InvalidParameterValueException, InvalidParameterTypeException) as err:
+            reason = str(err).removesuffix(f": {f.name}")  # rclpy appends the name
+            raise ValueError(f"parameter {f.name}: {reason}") from None
 
 
 def read(node: Any, cls: type[T], **extra: Any) -> T:
@@ -105,6 +115,9 @@ def read(node: Any, cls: type[T], **extra: Any) -> T:
             value = tuple(item(v) for v in value)
         elif hints[f.name] is float and isinstance(value, int):
             value = float(value)
+        for number in value if isinstance(value, tuple) else (value,):
+            if isinstance(number, float) and not math.isfinite(number):
+                raise ValueError(f"{f.name}={value!r} is not a finite number")
         values[f.name] = value
     return cls(**values)
 

@@ -10,6 +10,7 @@ the shutdown that follows gets the default behaviour again.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -80,12 +81,18 @@ def run_node(
     """Build the node, spin it until Ctrl-C/SIGTERM (or until its ``done`` future completes,
     if it has one), then ``close()`` it (if it can) and shut down. Returns 1 without spinning
     when ``configured(node)`` is False (an autostart whose configure failed: the log says
-    why)."""
+    why), 2 when building the node raises ``ValueError`` (a bad parameter: one line on
+    stderr)."""
     rclpy.init(
         args=args if args is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
     )
-    node = make_node()
+    try:
+        node = make_node()
+    except ValueError as err:  # a bad parameter value (params.declare/read say which)
+        print(f"{os.path.basename(sys.argv[0])}: error: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
     executor = SingleThreadedExecutor()
     try:
         if not configured(node):
