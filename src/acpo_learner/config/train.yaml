@@ -26,6 +26,7 @@
     num_envs: 8
     run_dir: runs/default
     resume: false
+    overwrite: false
     checkpoint_every: 1
     keep_checkpoints: 3
     tensorboard: true
