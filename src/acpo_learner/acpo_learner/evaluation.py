@@ -14,6 +14,7 @@ import gymnasium
 import numpy as np
 
 import safe_sim_bridge  # noqa: F401  (registers the tasks)
+from acpo_learner.config import ConfigError
 from acpo_learner.core.policy import Policy
 from safe_sim_bridge.vector import scale_action
 
@@ -53,11 +54,23 @@ def evaluate(
     render_mode: str | None = None,
     max_episode_steps: int | None = None,
 ) -> EvalResult:
-    """Run the protocol; ``frame_callback`` receives rendered frames (video recording)."""
+    """Run the protocol; ``frame_callback`` receives rendered frames (video recording).
+
+    Raises :class:`~acpo_learner.config.ConfigError` for fewer than one seed or episode, or a
+    task whose observation or action size is not the policy's."""
+    if seeds < 1 or episodes < 1:
+        raise ConfigError(f"seeds={seeds} and episodes={episodes} must both be at least 1")
     kwargs: dict = {"render_mode": render_mode} if render_mode else {}
     if max_episode_steps:
         kwargs["max_episode_steps"] = max_episode_steps
     env = gymnasium.make(task, **kwargs)
+    sizes = (int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)))
+    if sizes != (policy.obs_dim, policy.act_dim):
+        env.close()
+        raise ConfigError(
+            f"{task} has observation/action sizes {sizes}, the policy "
+            f"{(policy.obs_dim, policy.act_dim)} (trained on another task?)"
+        )
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
     k = len(env.unwrapped.cost_names)
     returns = np.zeros((seeds, episodes))

@@ -1,8 +1,10 @@
 """``acpo-eval CHECKPOINT``: the paper-style evaluation protocol (algorithms.md §1.8).
 
-CHECKPOINT is a checkpoint directory or a run directory (its latest checkpoint is used).
-Prints a table per evaluation seed and the overall mean ± std; ``--json`` writes the numbers;
-``--video out.gif|out.mp4`` records the episodes (tasks with ``render_mode="rgb_array"``).
+CHECKPOINT is a checkpoint directory or a run directory (its newest intact checkpoint is used:
+a corrupted newer one is skipped with a warning). Prints a table per evaluation seed and the
+overall mean ± std; ``--json`` writes the numbers; ``--video out.gif|out.mp4`` records the
+episodes (tasks with ``render_mode="rgb_array"``). Bad input ends in one line on stderr, exit
+status 2 (usage) or 1 (no intact checkpoint, unreadable files).
 """
 
 from __future__ import annotations
@@ -10,13 +12,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-from acpo_learner.evaluation import evaluate
-from acpo_learner.runner import load_algorithm
+from acpo_learner.cli import errors
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="acpo-eval", description=__doc__.split("\n")[0])
+    prog = "acpo-eval"
+    errors.show_warnings(prog)
+    parser = errors.OneLineParser(prog=prog, description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="checkpoint directory or run directory")
     parser.add_argument("--task", help="task id (default: the one the policy was trained on)")
     parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds")
@@ -31,6 +35,28 @@ def main(argv: list[str] | None = None) -> int:
         help="cut episodes at this many steps (0: the task's own limit); handy for videos",
     )
     args = parser.parse_args(argv)
+    for flag, value, least in (
+        ("--seeds", args.seeds, 1),
+        ("--episodes", args.episodes, 1),
+        ("--fps", args.fps, 1),
+        ("--max-episode-steps", args.max_episode_steps, 0),
+    ):
+        if value < least:
+            parser.error(f"{flag} must be at least {least}, got {value}")
+    if not Path(args.checkpoint).is_dir():
+        parser.error(f"{args.checkpoint}: no such checkpoint or run directory")
+    try:
+        return _evaluate(args, prog)
+    except Exception as error:
+        status = errors.exit_status(error)
+        if status is None:
+            raise
+        return errors.report(prog, error, status)
+
+
+def _evaluate(args: argparse.Namespace, prog: str) -> int:
+    from acpo_learner.evaluation import evaluate
+    from acpo_learner.runner import load_algorithm
 
     algo, meta = load_algorithm(args.checkpoint)
     task = args.task or meta["run"]["task"]
@@ -39,10 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.video:
         import imageio.v2 as imageio
 
-        if args.video.endswith(".gif"):
-            writer = imageio.get_writer(args.video, duration=1000.0 / args.fps, loop=0)
-        else:  # mp4 and friends go through ffmpeg (pip install imageio-ffmpeg)
-            writer = imageio.get_writer(args.video, fps=args.fps)
+        try:
+            if args.video.endswith(".gif"):
+                writer = imageio.get_writer(args.video, duration=1000.0 / args.fps, loop=0)
+            else:  # mp4 and friends go through ffmpeg (pip install imageio-ffmpeg)
+                writer = imageio.get_writer(args.video, fps=args.fps)
+        except (ImportError, ValueError, RuntimeError) as error:
+            return errors.report(prog, f"--video {args.video}: {error}", errors.USAGE)
     try:
         result = evaluate(
             algo.policy,

@@ -5,7 +5,8 @@ seeds of one configuration form one group; each group is drawn as the mean over 
 a shaded ± one standard deviation band, against env steps. When one algorithm appears with
 several configurations, each label names the settings in which they differ (e.g.
 ``acpo rho=0.1 lambda_lr=0.01``). The cost panel draws the cost limit. Writes ``--out``
-(default ``curves.png``).
+(default ``curves.png``). Bad input ends in one line on stderr, exit status 2 (not a run
+directory) or 1 (an unreadable ``run.json`` or ``metrics.jsonl``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from acpo_learner.runner import read_metrics
+from acpo_learner.cli import errors
+from acpo_learner.runner import RunDirError, read_metrics
 
 GroupKey = tuple[str, str, tuple[tuple[str, str], ...]]  # (algorithm, task, config items)
 
@@ -30,18 +32,26 @@ def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
         meta_path = Path(run_dir) / "run.json"
         if not meta_path.exists():
             raise FileNotFoundError(f"{run_dir}: no run.json (not a run directory)")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = json.loads(meta_path.read_text())
+            task = meta["run"]["task"]
+            config = meta["algorithm_config"]
+            items = tuple(sorted((k, json.dumps(v)) for k, v in config.items()))
+            key = (meta["algorithm"], task, items)
+            limit = float(config["cost_limit"][0])
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise RunDirError(f"{meta_path} is not a run description ({err!r})") from None
         records = read_metrics(run_dir)
         if not records:
             continue
-        steps = np.array([r["train/env_steps"] for r in records])
-        ret = np.array([r[metric_return] for r in records])
-        cost = np.array([r.get(metric_cost, r.get(metric_cost + "/0", np.nan)) for r in records])
-        task = meta["run"]["task"]
-        config = meta["algorithm_config"]
-        items = tuple(sorted((k, json.dumps(v)) for k, v in config.items()))
-        groups[(meta["algorithm"], task, items)].append((steps, ret, cost))
-        limits[task] = float(config["cost_limit"][0])
+        try:
+            steps = np.array([r["train/env_steps"] for r in records])
+            ret = np.array([r[metric_return] for r in records])
+            cost = [r.get(metric_cost, r.get(metric_cost + "/0", np.nan)) for r in records]
+        except KeyError as err:
+            raise RunDirError(f"{run_dir}/metrics.jsonl: a record lacks {err}") from None
+        groups[key].append((steps, ret, np.array(cost)))
+        limits[task] = limit
     return groups, limits
 
 
@@ -59,7 +69,9 @@ def group_labels(keys: list[GroupKey]) -> dict[GroupKey, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="acpo-plot", description=__doc__.split("\n")[0])
+    prog = "acpo-plot"
+    errors.show_warnings(prog)
+    parser = errors.OneLineParser(prog=prog, description=__doc__.split("\n")[0])
     parser.add_argument("run_dirs", nargs="+", help="run directories (several seeds/algorithms)")
     parser.add_argument("--out", default="curves.png", help="output PNG file")
     parser.add_argument(
@@ -68,6 +80,19 @@ def main(argv: list[str] | None = None) -> int:
         help="plot the 50-episode window means instead of the current-epoch means",
     )
     args = parser.parse_args(argv)
+    for run_dir in args.run_dirs:
+        if not (Path(run_dir) / "run.json").is_file():
+            parser.error(f"{run_dir}: not a run directory (no run.json)")
+    try:
+        return _plot(args)
+    except Exception as error:
+        status = errors.exit_status(error)
+        if status is None:
+            raise
+        return errors.report(prog, error, status)
+
+
+def _plot(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")

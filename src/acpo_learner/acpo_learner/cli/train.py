@@ -3,20 +3,28 @@
 Every field of the run configuration and of the chosen algorithm's configuration is a flag
 (``acpo-train --algo acpo --help`` lists them with their defaults); ``--steps`` is short for
 ``--total-steps`` and ``--algo`` for ``--algorithm``.
+
+Bad input ends in one line on stderr and exit status 2 (usage, configuration) or 1 (a run
+directory in use or corrupted), see :mod:`acpo_learner.cli.errors`. SIGINT and SIGTERM end the
+run after its current epoch's checkpoint is safe, with exit status 130, even when the process
+was started with SIGINT ignored (a background job of a non-interactive shell).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from typing import Any
 
 from acpo_learner import config as config_lib
 from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.cli import errors
 from acpo_learner.runner import RunConfig, train
 
 
 def build_parser(algo: str, prog: str = "acpo-train") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = errors.OneLineParser(
         prog=prog,
         description="Train a constrained RL algorithm on a safety task (offline runner).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -41,7 +49,7 @@ def build_parser(algo: str, prog: str = "acpo-train") -> argparse.ArgumentParser
 
 
 def parse(argv: list[str] | None = None, prog: str = "acpo-train"):
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = errors.OneLineParser(prog=prog, add_help=False)
     pre.add_argument(
         "--algorithm", "--algo", dest="algorithm", default="acpo", choices=sorted(ALGORITHMS)
     )
@@ -52,21 +60,45 @@ def parse(argv: list[str] | None = None, prog: str = "acpo-train"):
     return run, algo_config
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_on_signals() -> dict[int, Any]:
+    """SIGINT and SIGTERM raise ``KeyboardInterrupt`` (explicitly: a background job of a
+    non-interactive shell starts with SIGINT ignored). Returns the previous handlers."""
+    return {
+        signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
+        signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
+    prog = "acpo-train"
+    errors.show_warnings(prog)
+    previous = stop_on_signals()
     try:
-        run, algo_config = parse(argv)
-    except ValueError as error:  # invalid config values: say which, no traceback
-        print(f"acpo-train: error: {error}", file=sys.stderr)
-        return 2
-    try:
-        records = train(run, algo_config)
-    except KeyboardInterrupt:
-        print(
-            "\nacpo-train: interrupted; the last completed epoch is checkpointed in "
-            f"{run.run_dir}/checkpoints (continue with --resume true)",
-            file=sys.stderr,
-        )
-        return 130
+        try:
+            run, algo_config = parse(argv)
+        except ValueError as error:  # invalid config values: say which, no traceback
+            return errors.report(prog, error, errors.USAGE)
+        try:
+            records = train(run, algo_config)
+        except KeyboardInterrupt:
+            print(
+                f"\n{prog}: interrupted; the last completed epoch is checkpointed in "
+                f"{run.run_dir}/checkpoints (continue with --resume true)",
+                file=sys.stderr,
+            )
+            return errors.INTERRUPTED
+        except Exception as error:
+            status = errors.exit_status(error)
+            if status is None:
+                raise
+            return errors.report(prog, error, status)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if records:
         print_summary(records[-1], run.run_dir)
     return 0

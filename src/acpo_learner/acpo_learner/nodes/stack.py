@@ -140,6 +140,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except ExternalShutdownException:
         stop.requested = True
+    except Exception as error:  # bad input (acpo_learner.cli.errors): one line, no traceback
+        from acpo_learner.cli import errors
+
+        if (status := errors.exit_status(error)) is None:
+            raise
+        return errors.report("acpo-stack", error, status)
     finally:
         rclpy.try_shutdown()
     if stop.requested:
