@@ -1,6 +1,7 @@
 """NaN and infinities are refused in every numeric config field, by every entry path: the
 dataclasses themselves, ``from_dict`` (run.json, checkpoints), ``acpo-train`` flags and ROS
-parameters (``acpo_msgs_py.params``, the learner node's configure, a node process)."""
+parameters (``acpo_msgs_py.params``, the learner node's configure, a node process). Also: the
+learner node's configure fails cleanly in a run directory another trainer holds."""
 
 from __future__ import annotations
 
@@ -163,6 +164,32 @@ def test_the_learner_node_does_not_configure_with_a_nan(tmp_path, context):
         assert not (tmp_path / "run").exists()
     finally:
         learner.destroy_node()
+
+
+def test_the_learner_node_does_not_configure_in_a_run_dir_in_use(tmp_path, context):
+    from acpo_learner.nodes.learner_node import LearnerNode
+    from acpo_learner.runner import RunDirLock
+
+    (tmp_path / "run").mkdir()
+    held = RunDirLock(tmp_path / "run")  # another trainer
+    try:
+        learner = LearnerNode(
+            namespace="/busy",
+            context=context,
+            parameter_overrides=[
+                Parameter("task", value="SafetyToyBudget-v0"),
+                Parameter("num_envs", value=2),
+                Parameter("steps_per_epoch", value=200),
+                Parameter("run_dir", value=str(tmp_path / "run")),
+            ],
+        )
+        try:
+            assert learner.session is None
+            assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
+        finally:
+            learner.destroy_node()
+    finally:
+        held.release()
 
 
 @pytest.mark.parametrize(
