@@ -107,13 +107,14 @@ def test_observation_round_trip(seed):
     obs = _special_float32(rng, (n, d))
     ints = _header_ints(rng)
     msg = codec.encode_observation(obs, **ints)
+    crc = codec.data_crc(obs)
     assert msg.layout.dim[0].label == (
-        f"acpo/1 kind=observation seq={ints['seq']} policy={ints['policy']} "
-        f"sim={ints['sim']} step={ints['step']}"
+        f"acpo/2 kind=observation seq={ints['seq']} policy={ints['policy']} "
+        f"sim={ints['sim']} step={ints['step']}" + (f" crc={crc}" if crc else "")
     )
     for kwargs in ({}, {"num_envs": n, "obs_dim": d}):
         header, got = codec.decode_observation(msg, **kwargs)
-        assert header == Header("observation", **ints)
+        assert header == Header("observation", **ints, crc=crc)
         assert all(type(getattr(header, key)) is int for key in ints)
         _same_bits(got, obs)
 
@@ -122,7 +123,7 @@ def test_header_integers_survive_exactly_where_float32_would_round():
     for value in BIG_INTS:
         ints = {"seq": value, "policy": value, "sim": value, "step": value}
         header, _ = codec.decode_observation(_obs_msg(**ints))
-        assert header == Header("observation", **ints)
+        assert header._replace(crc=0) == Header("observation", **ints)
     assert float(np.float32(2**24 + 1)) != 2**24 + 1  # what a float32 payload would lose
 
 
@@ -369,16 +370,17 @@ def test_hand_cdr_encoder_reproduces_the_ros2_md_golden_vector():
 def test_observation_golden_bytes():
     obs = np.array([[1.0, -2.0, 0.5], [3.25, 0.0, -0.0]], np.float32)
     msg = codec.encode_observation(obs, seq=2**40 + 3, policy=7, sim=12, step=5)
-    label = "acpo/1 kind=observation seq=1099511627779 policy=7 sim=12 step=5"
+    label = "acpo/2 kind=observation seq=1099511627779 policy=7 sim=12 step=5 crc=837329820"
+    assert codec.data_crc(obs) == 837329820  # zlib.crc32 of the 24 float32 bytes
     assert (len(label) + 1) % 4 != 0  # the string is followed by alignment padding
     want = _hand_multiarray(
         [(label, 1, 6), ("env", 2, 6), ("obs", 3, 3)], [1.0, -2.0, 0.5, 3.25, 0.0, -0.0]
     )
     raw = serialize_message(msg)
     _assert_cdr(raw, want)
-    assert want[1] == [77, 78, 79]  # a 64-character label + NUL is padded to 68 bytes
+    assert want[1] == [91]  # a 78-character label + NUL is padded to 80 bytes
     header, got = codec.decode_observation(deserialize_message(raw, Float32MultiArray))
-    assert header == Header("observation", 2**40 + 3, 7, 12, 5)
+    assert header == Header("observation", 2**40 + 3, 7, 12, 5, crc=837329820)
     _same_bits(got, obs)
 
 
@@ -394,7 +396,7 @@ def test_policy_golden_bytes():
         "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
     }
     digest = hashlib.sha256(payload).hexdigest()
-    label = f"acpo/1 kind=policy version=3 format=safetensors sha256={digest}"
+    label = f"acpo/2 kind=policy version=3 format=safetensors sha256={digest}"
     want = _hand_multiarray([(label, len(payload), len(payload))], payload, uint8=True)
     raw = serialize_message(msg)
     _assert_cdr(raw, want)
@@ -441,34 +443,34 @@ HEADER_FIELD = "layout.dim[0].label"
 @pytest.mark.parametrize(
     ("label", "text"),
     [
-        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step=17", "unsupported schema version"),
-        ("acpo/10 kind=observation seq=42 policy=3 sim=0 step=17", "unsupported schema version"),
+        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step=17", "unsupported schema version"),
+        ("acpo/20 kind=observation seq=42 policy=3 sim=0 step=17", "unsupported schema version"),
         ("ACPO/1 kind=observation seq=42 policy=3 sim=0 step=17", "not an ACPO header"),
         ("", "not an ACPO header"),
         ("kind=observation seq=42 policy=3 sim=0 step=17", "not an ACPO header"),
-        ("acpo/1 kind=action seq=42 policy=3 sim=0 step=17", "message kind 'action'"),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0", "missing ['step']"),
-        ("acpo/1 seq=42 policy=3 sim=0 step=17", "missing ['kind']"),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step=17 ts=9", "unknown ['ts']"),
-        ("acpo/1 kind=observation seq=42 seq=42 policy=3 sim=0 step=17", "duplicate header key"),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step", "malformed header entry"),
-        ("acpo/1 kind=observation seq=42  policy=3 sim=0 step=17", "malformed header entry"),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step=17 ", "malformed header entry"),
-        ("acpo/1 kind=observation =42 policy=3 sim=0 step=17", "malformed header entry"),
-        ("acpo/1 kind=observation seq=abc policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq= policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq=1.5 policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq=-1 policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq=+1 policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq=1e3 policy=3 sim=0 step=17", "header seq="),
-        ("acpo/1 kind=observation seq=42 policy=0x3 sim=0 step=17", "header policy="),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=\u00b2 step=17", "header sim="),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=\u0663 step=17", "header sim="),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step=\uff11", "header step="),
-        (f"acpo/1 kind=observation seq={2**63} policy=3 sim=0 step=17", "header seq"),
-        (f"acpo/1 kind=observation seq={10**19 + 1} policy=3 sim=0 step=17", "header seq"),
-        (f"acpo/1 kind=observation seq={2**64} policy=3 sim=0 step=17", "header seq"),
-        ("acpo/1 kind=observation seq=42 policy=3 sim=0 step=17 " + "x=1 " * 200, "longer"),
+        ("acpo/2 kind=action seq=42 policy=3 sim=0 step=17", "message kind 'action'"),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0", "missing ['step']"),
+        ("acpo/2 seq=42 policy=3 sim=0 step=17", "missing ['kind']"),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step=17 ts=9", "unknown ['ts']"),
+        ("acpo/2 kind=observation seq=42 seq=42 policy=3 sim=0 step=17", "duplicate header key"),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step", "malformed header entry"),
+        ("acpo/2 kind=observation seq=42  policy=3 sim=0 step=17", "malformed header entry"),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step=17 ", "malformed header entry"),
+        ("acpo/2 kind=observation =42 policy=3 sim=0 step=17", "malformed header entry"),
+        ("acpo/2 kind=observation seq=abc policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq= policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq=1.5 policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq=-1 policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq=+1 policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq=1e3 policy=3 sim=0 step=17", "header seq="),
+        ("acpo/2 kind=observation seq=42 policy=0x3 sim=0 step=17", "header policy="),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=\u00b2 step=17", "header sim="),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=\u0663 step=17", "header sim="),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step=\uff11", "header step="),
+        (f"acpo/2 kind=observation seq={2**63} policy=3 sim=0 step=17", "header seq"),
+        (f"acpo/2 kind=observation seq={10**19 + 1} policy=3 sim=0 step=17", "header seq"),
+        (f"acpo/2 kind=observation seq={2**64} policy=3 sim=0 step=17", "header seq"),
+        ("acpo/2 kind=observation seq=42 policy=3 sim=0 step=17 " + "x=1 " * 200, "longer"),
     ],
 )
 def test_header_rejections_name_the_field(label, text):
@@ -479,7 +481,7 @@ def test_header_rejections_name_the_field(label, text):
 
 
 def test_oversized_label_on_every_axis_and_on_the_policy():
-    label = "acpo/1 kind=observation seq=1 policy=1 sim=0 step=0 "
+    label = "acpo/2 kind=observation seq=1 policy=1 sim=0 step=0 "
     label += "a" * (MAX_LABEL + 1 - len(label))
     with _raises(f"label longer than {MAX_LABEL}"):
         codec.decode_observation(_relabel(_obs_msg(), 0, label))
@@ -510,7 +512,7 @@ def test_wrong_kind_for_each_array_decoder():
     with _raises("message kind 'reward', expected 'transitions'"):
         codec.decode_transitions(reward)
     reward = codec.encode_reward(np.zeros(2), 1, 1)
-    reward.layout.dim[0].label = "acpo/1 kind=cost seq=1 policy=1 sim=0 step=0"
+    reward.layout.dim[0].label = "acpo/2 kind=cost seq=1 policy=1 sim=0 step=0"
     with _raises("message kind 'cost', expected 'reward'"):
         codec.decode_reward(reward)
 
@@ -797,7 +799,7 @@ def _policy_msg(version=3, payload=None, label=None):
         digest = hashlib.sha256(payload).hexdigest()
         msg.layout.dim[
             0
-        ].label = f"acpo/1 kind=policy version={version} format=safetensors sha256={digest}"
+        ].label = f"acpo/2 kind=policy version={version} format=safetensors sha256={digest}"
     if label is not None:
         msg.layout.dim[0].label = label
     return msg
@@ -852,23 +854,23 @@ _DIGEST = "0" * 64
     ("label", "text"),
     [
         (
-            f"acpo/1 kind=policy version=3 format=pickle sha256={_DIGEST}",
+            f"acpo/2 kind=policy version=3 format=pickle sha256={_DIGEST}",
             "payload format 'pickle'",
         ),
-        (f"acpo/1 kind=policy version=3 format=SafeTensors sha256={_DIGEST}", "payload format"),
-        (f"acpo/1 kind=policy version=3 format= sha256={_DIGEST}", "payload format ''"),
-        (f"acpo/2 kind=policy version=3 format=safetensors sha256={_DIGEST}", "schema version"),
-        (f"acpo/1 kind=observation version=3 format=safetensors sha256={_DIGEST}", "kind"),
-        (f"acpo/1 kind=policy version=3 sha256={_DIGEST}", "header keys"),
-        (f"acpo/1 kind=policy version=3 format=safetensors sha256={_DIGEST} seq=1", "header keys"),
-        (f"acpo/1 kind=policy version=3 version=3 format=safetensors sha256={_DIGEST}", "duplic"),
-        (f"acpo/1 kind=policy version=-3 format=safetensors sha256={_DIGEST}", "version="),
-        (f"acpo/1 kind=policy version=v3 format=safetensors sha256={_DIGEST}", "version="),
-        (f"acpo/1 kind=policy version={2**63} format=safetensors sha256={_DIGEST}", "version"),
-        (f"acpo/1 kind=policy version=\u00b3 format=safetensors sha256={_DIGEST}", "version="),
-        ("acpo/1 kind=policy version=3 format=safetensors sha256=" + "A" * 64, "sha256"),
-        ("acpo/1 kind=policy version=3 format=safetensors sha256=" + "0" * 63, "sha256"),
-        ("acpo/1 kind=policy version=3 format=safetensors sha256=" + "g" * 64, "sha256"),
+        (f"acpo/2 kind=policy version=3 format=SafeTensors sha256={_DIGEST}", "payload format"),
+        (f"acpo/2 kind=policy version=3 format= sha256={_DIGEST}", "payload format ''"),
+        (f"acpo/1 kind=policy version=3 format=safetensors sha256={_DIGEST}", "schema version"),
+        (f"acpo/2 kind=observation version=3 format=safetensors sha256={_DIGEST}", "kind"),
+        (f"acpo/2 kind=policy version=3 sha256={_DIGEST}", "header keys"),
+        (f"acpo/2 kind=policy version=3 format=safetensors sha256={_DIGEST} seq=1", "header keys"),
+        (f"acpo/2 kind=policy version=3 version=3 format=safetensors sha256={_DIGEST}", "duplic"),
+        (f"acpo/2 kind=policy version=-3 format=safetensors sha256={_DIGEST}", "version="),
+        (f"acpo/2 kind=policy version=v3 format=safetensors sha256={_DIGEST}", "version="),
+        (f"acpo/2 kind=policy version={2**63} format=safetensors sha256={_DIGEST}", "version"),
+        (f"acpo/2 kind=policy version=\u00b3 format=safetensors sha256={_DIGEST}", "version="),
+        ("acpo/2 kind=policy version=3 format=safetensors sha256=" + "A" * 64, "sha256"),
+        ("acpo/2 kind=policy version=3 format=safetensors sha256=" + "0" * 63, "sha256"),
+        ("acpo/2 kind=policy version=3 format=safetensors sha256=" + "g" * 64, "sha256"),
     ],
 )
 def test_policy_header_rejections(label, text):
@@ -907,7 +909,7 @@ def test_policy_size_limit(monkeypatch):
 # ------------------------------------------------------------------ rejections: diagnostics
 def _episode_status(**overrides):
     values = {
-        "schema": "acpo/1",
+        "schema": "acpo/2",
         "sim": "1",
         "env": "2",
         "policy": "3",
@@ -935,7 +937,7 @@ def test_episodes_accept_the_hand_built_status():
 @pytest.mark.parametrize(
     ("overrides", "text"),
     [
-        ({"schema": "acpo/2"}, "value 'schema' is 'acpo/2'"),
+        ({"schema": "acpo/1"}, "value 'schema' is 'acpo/1'"),
         ({"schema": None}, "value 'schema' is '<missing>'"),
         ({"sim": None}, "missing value 'sim'"),
         ({"length": None}, "missing value 'length'"),
@@ -984,7 +986,7 @@ def _metrics(values: dict[str, str], name=METRICS_STATUS):
     return _episodes(status)
 
 
-_METRICS = {"schema": "acpo/1", "epoch": "4", "policy": "5", "loss": "0.5"}
+_METRICS = {"schema": "acpo/2", "epoch": "4", "policy": "5", "loss": "0.5"}
 
 
 @pytest.mark.parametrize(

@@ -262,7 +262,7 @@ def mutated_float_msgs(draw, with_kind: bool = False):
 # ------------------------------------------------------------------ diagnostics
 KEYS = ["schema", "sim", "env", "policy", "return", "length", "epoch", "cost/hazard", "cost/"]
 VALUES = [
-    "acpo/1",
+    "acpo/2",
     "acpo/2",
     "",
     "nan",
@@ -442,7 +442,7 @@ def policy_msgs(draw) -> UInt8MultiArray:
     payload = draw(safetensors_payloads())
     digest = hashlib.sha256(payload).hexdigest()
     version = draw(header_ints)
-    label = f"acpo/1 kind=policy version={version} format=safetensors sha256={digest}"
+    label = f"acpo/2 kind=policy version={version} format=safetensors sha256={digest}"
     if draw(st.integers(0, 2)) == 0:
         label = draw(mutated(label, min_edits=1) | any_text)
     msg = UInt8MultiArray()
@@ -600,7 +600,7 @@ any_message = st.one_of(
     mutated_float_msgs(),
     random_diagnostics(),
     policy_msgs(),
-    st.sampled_from([None, b"", "acpo/1", 0, [], {}, Float32MultiArray(), UInt8MultiArray()]),
+    st.sampled_from([None, b"", "acpo/2", 0, [], {}, Float32MultiArray(), UInt8MultiArray()]),
     st.builds(DiagnosticStatus),
 )
 
@@ -637,6 +637,8 @@ def test_valid_arrays_round_trip(case, with_shape):
         chunk = codec.decode_transitions(msg, n, d, a, k)
         got_header, got = chunk.header, chunk._asdict()
         del got["header"]
+    if kind == "observation":  # the encoder adds the data's CRC-32
+        header = header._replace(crc=codec.data_crc(arrays["obs"]))
     assert got_header == header
     assert set(got) == set(arrays)
     for name, want in arrays.items():

@@ -54,12 +54,19 @@ def test_topic_type_is_an_importable_pkg_msg_type(key):
     cls()  # the type support loads
 
 
-@pytest.mark.parametrize("key", sorted(TOPICS))
+@pytest.mark.parametrize("key", sorted(set(TOPICS) - {"diagnostics"}))
 def test_topic_names_are_relative_and_resolve_under_the_namespace(key):
     name = TOPICS[key].name
     assert not name.startswith("/") and re.fullmatch(r"[a-z][a-z0-9_]*(/[a-z][a-z0-9_]*)*", name)
     assert resolve(key) == f"/acpo/{name}"
     assert resolve(key, "/robot_2") == f"/robot_2/{name}"
+
+
+def test_diagnostics_is_the_ros_wide_topic_in_every_namespace():
+    """Node status goes to ``/diagnostics`` (the ROS convention), whatever the namespace."""
+    assert TOPICS["diagnostics"].name == "/diagnostics"
+    assert TOPICS["diagnostics"].msg_type == "diagnostic_msgs/msg/DiagnosticArray"
+    assert resolve("diagnostics") == resolve("diagnostics", "/robot_2") == "/diagnostics"
 
 
 def test_topic_names_are_unique():

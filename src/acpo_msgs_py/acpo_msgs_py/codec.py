@@ -5,7 +5,8 @@ self-describing:
 
 * ``layout.dim[0]`` is a **label header**, a size-1 outer axis whose label carries the integers
   that must not be rounded through float32, e.g.
-  ``acpo/1 kind=observation seq=42 policy=3 sim=0 step=17``. Because its size is 1 and its
+  ``acpo/2 kind=observation seq=42 policy=3 sim=0 step=17 learner=81.. sha=39.. attempt=77..
+  node=52.. crc=30..``. Because its size is 1 and its
   stride is the total element count, a generic MultiArray reader still gets the right shape.
 * the other dimensions name the axes (``env``, ``obs``, ``step``, …); an axis of mixed columns
   is labelled with its fields and widths, e.g. ``action:6,logp:1``.
@@ -14,7 +15,12 @@ self-describing:
 
 Header integers: ``seq`` is the sim's vector-step counter (never reset, so loss and duplication
 show as gaps and repeats), ``policy`` the policy version (= learner epoch) the data belongs to,
-``sim`` the sim node's id and ``step`` the vector-step index within the epoch.
+``sim`` the sim node's id and ``step`` the vector-step index within the epoch. The protocol's
+identities (``docs/protocol.md``) follow; each is omitted from the label when it is 0:
+``learner`` the incarnation of the learner that announced the policy, ``sha`` the first 60 bits
+of that policy's sha256 (:func:`sha_key`), ``attempt`` the sim's id of this try of the epoch,
+``node`` the incarnation of the sending node, and ``crc`` the CRC-32 of an observation's data
+(an action echoes the one of the observation it answers).
 
 Every ``decode_*`` either returns numpy arrays of the documented shapes or raises
 :class:`MessageError` naming the field: wrong schema version or kind, unknown or missing header
@@ -28,6 +34,7 @@ import array
 import hashlib
 import json
 import math
+import zlib
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -35,10 +42,12 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
-SCHEMA = "acpo/1"
+SCHEMA = "acpo/2"
 MAX_LABEL = 512
 MAX_POLICY_BYTES = 256 * 1024 * 1024
 INT_KEYS = ("seq", "policy", "sim", "step")
+#: Identity keys of the recovery protocol (docs/protocol.md), written only when not 0.
+ID_KEYS = ("learner", "sha", "attempt", "node", "crc")
 _INT_LIMIT = 2**63
 
 
@@ -54,11 +63,26 @@ class Header(NamedTuple):
     policy: int = 0
     sim: int = 0
     step: int = 0
+    learner: int = 0
+    sha: int = 0
+    attempt: int = 0
+    node: int = 0
+    crc: int = 0
 
     def label(self) -> str:
-        return f"{SCHEMA} kind={self.kind} " + " ".join(
-            f"{key}={int(getattr(self, key))}" for key in INT_KEYS
-        )
+        ids = "".join(f" {key}={int(getattr(self, key))}" for key in ID_KEYS if getattr(self, key))
+        ints = " ".join(f"{key}={int(getattr(self, key))}" for key in INT_KEYS)
+        return f"{SCHEMA} kind={self.kind} {ints}{ids}"
+
+
+def sha_key(sha256_hex: str) -> int:
+    """The ``sha`` header integer of a policy: the first 60 bits of its sha256 digest."""
+    return int(sha256_hex[:15], 16)
+
+
+def data_crc(values: np.ndarray) -> int:
+    """CRC-32 of an array's float32 C-order bytes (the ``crc`` of an observation)."""
+    return zlib.crc32(np.ascontiguousarray(values, dtype=np.float32))
 
 
 _MESSAGE_CLASSES = {
@@ -87,7 +111,7 @@ def _check_int(name: str, value: int) -> int:
 
 
 def _parse_pairs(label: Any, field: str) -> dict[str, str]:
-    """``'acpo/1 k=v k=v'`` -> ``{k: v}`` after checking the schema token."""
+    """``'acpo/2 k=v k=v'`` -> ``{k: v}`` after checking the schema token."""
     if not isinstance(label, str):
         raise MessageError(f"{field}: expected a string label")
     if len(label) > MAX_LABEL:
@@ -121,15 +145,26 @@ def _parse_int(pairs: dict[str, str], key: str, field: str) -> int:
 def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> Header:
     """Parse and check an array message's label header of ``kind``."""
     pairs = _parse_pairs(label, field)
-    expected = {"kind", *INT_KEYS}
-    if set(pairs) != expected:
-        missing, unknown = expected - set(pairs), set(pairs) - expected
+    required = {"kind", *INT_KEYS}
+    missing, unknown = required - set(pairs), set(pairs) - required - set(ID_KEYS)
+    if missing or unknown:
         raise MessageError(
             f"{field}: header keys wrong (missing {sorted(missing)}, unknown {sorted(unknown)})"
         )
     if pairs["kind"] != kind:
         raise MessageError(f"{field}: message kind {pairs['kind']!r}, expected {kind!r}")
-    return Header(kind, *(_parse_int(pairs, key, field) for key in INT_KEYS))
+    values = {key: _parse_int(pairs, key, field) for key in (*INT_KEYS, *ID_KEYS) if key in pairs}
+    return Header(kind, **values)
+
+
+def header_kind(msg: Any) -> str:
+    """The ``kind=`` of an array message's label header, unchecked ('' if there is none); the
+    matching ``decode_*`` checks everything."""
+    dims = getattr(getattr(msg, "layout", None), "dim", None)
+    label = dims[0].label if dims else ""
+    if not isinstance(label, str) or not label.startswith(f"{SCHEMA} kind="):
+        return ""
+    return label[len(SCHEMA) + 6 :].partition(" ")[0]
 
 
 def fields_label(fields: Sequence[tuple[str, int]]) -> str:
@@ -246,28 +281,43 @@ def _flags(kind: str, name: str, values: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ observation
-def encode_observation(obs: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
-    """Observations ``(N, obs_dim)`` of one vector step."""
-    return _encode_array(Header("observation", seq, policy, sim, step), ("env", "obs"), obs)
+def encode_observation(
+    obs: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int
+):
+    """Observations ``(N, obs_dim)`` of one vector step; ``ids``: the protocol identities
+    (``learner``, ``sha``, ``attempt``, ``node``); the ``crc`` of the data is added here."""
+    data = np.ascontiguousarray(obs, dtype=np.float32)
+    header = Header("observation", seq, policy, sim, step, crc=data_crc(data), **ids)
+    return _encode_array(header, ("env", "obs"), data)
 
 
 def decode_observation(
     msg: Any, num_envs: int | None = None, obs_dim: int | None = None
 ) -> tuple[Header, np.ndarray]:
+    """-> header, obs ``(N, obs_dim)``; the data must match the header's ``crc``."""
     header, obs, _ = _decode_array(msg, "observation", ("env", "obs"), (num_envs, obs_dim))
     _require_finite("observation", "obs", obs)
+    if data_crc(obs) != header.crc:
+        raise MessageError("observation: data do not match the header's crc")
     return header, obs
 
 
 # ------------------------------------------------------------------ action
 def encode_action(
-    action: np.ndarray, logp: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0
+    action: np.ndarray,
+    logp: np.ndarray,
+    seq: int,
+    policy: int,
+    sim: int = 0,
+    step: int = 0,
+    **ids: int,
 ):
-    """Actions ``(N, act_dim)`` and their log-probs ``(N,)``, echoing the observation's seq."""
+    """Actions ``(N, act_dim)`` and their log-probs ``(N,)``, echoing the observation's seq
+    (and its identities and ``crc``; ``node`` is the executor's incarnation)."""
     action = np.asarray(action, np.float32)
     values = np.concatenate([action, np.asarray(logp, np.float32).reshape(-1, 1)], axis=1)
     label = fields_label([("action", action.shape[1]), ("logp", 1)])
-    return _encode_array(Header("action", seq, policy, sim, step), ("env", label), values)
+    return _encode_array(Header("action", seq, policy, sim, step, **ids), ("env", label), values)
 
 
 def decode_action(
@@ -282,10 +332,27 @@ def decode_action(
     return header, parts["action"], parts["logp"][:, 0]
 
 
+# ------------------------------------------------------------------ resync
+def encode_resync(seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int):
+    """The executor's answer to an observation of an epoch attempt it cannot continue (it
+    restarted, or lost its sampling stream): "restart this epoch from its boundary". Sent on
+    ``executor/action``; echoes the observation's header; carries no data."""
+    return _encode_array(
+        Header("resync", seq, policy, sim, step, **ids), ("none",), np.zeros(0, np.float32)
+    )
+
+
+def decode_resync(msg: Any) -> Header:
+    header, _, _ = _decode_array(msg, "resync", ("none",), (0,))
+    return header
+
+
 # ------------------------------------------------------------------ reward and cost
-def encode_reward(reward: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
+def encode_reward(
+    reward: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int
+):
     """Per-step rewards ``(N,)`` (inspection stream)."""
-    return _encode_array(Header("reward", seq, policy, sim, step), ("env",), reward)
+    return _encode_array(Header("reward", seq, policy, sim, step, **ids), ("env",), reward)
 
 
 def decode_reward(msg: Any, num_envs: int | None = None) -> tuple[Header, np.ndarray]:
@@ -294,9 +361,9 @@ def decode_reward(msg: Any, num_envs: int | None = None) -> tuple[Header, np.nda
     return header, reward
 
 
-def encode_cost(cost: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0):
+def encode_cost(cost: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int):
     """Per-step costs ``(N, K)`` (inspection stream)."""
-    return _encode_array(Header("cost", seq, policy, sim, step), ("env", "cost"), cost)
+    return _encode_array(Header("cost", seq, policy, sim, step, **ids), ("env", "cost"), cost)
 
 
 def decode_cost(
@@ -354,8 +421,11 @@ def encode_transitions(
     policy: int,
     sim: int = 0,
     step: int = 0,
+    **ids: int,
 ):
-    """Pack ``T`` vector steps (shapes as :class:`TransitionChunk`) into one message."""
+    """Pack ``T`` vector steps (shapes as :class:`TransitionChunk`) into one message;
+    ``ids``: the protocol identities of the epoch attempt (``learner``, ``sha``, ``attempt``,
+    ``node``)."""
     t, n = np.shape(logp)
     columns = [
         np.asarray(obs, np.float32),
@@ -372,7 +442,7 @@ def encode_transitions(
     )
     values = np.concatenate(columns, axis=-1)
     return _encode_array(
-        Header("transitions", seq, policy, sim, step), ("step", "env", label), values
+        Header("transitions", seq, policy, sim, step, **ids), ("step", "env", label), values
     )
 
 
@@ -581,22 +651,112 @@ def decode_metrics(msg: Any) -> Metrics:
     return Metrics(_int(values, "epoch", kind), _int(values, "policy", kind), stats)
 
 
+# ------------------------------------------------------------------ node status (/diagnostics)
+#: ROS diagnostic levels (``diagnostic_msgs/DiagnosticStatus``), by name.
+LEVELS = {
+    "OK": DiagnosticStatus.OK,
+    "WARN": DiagnosticStatus.WARN,
+    "ERROR": DiagnosticStatus.ERROR,
+}
+
+
+class NodeStatus(NamedTuple):
+    """One node's protocol status: ``level`` one of :data:`LEVELS`' names, a one-line
+    ``message`` (what it does or waits for), the node's name, and string ``values``."""
+
+    level: str
+    name: str
+    message: str
+    hardware_id: str = ""
+    values: dict[str, str] = {}  # noqa: RUF012  (a NamedTuple default is never mutated)
+
+
+def encode_status(status: NodeStatus, stamp=None) -> DiagnosticArray:
+    """A ``DiagnosticArray`` with one status, for ``/diagnostics`` (the ROS convention)."""
+    msg = DiagnosticArray()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    values = [KeyValue(key="schema", value=SCHEMA)]
+    values += [KeyValue(key=str(k), value=str(v)) for k, v in status.values.items()]
+    msg.status.append(
+        DiagnosticStatus(
+            level=LEVELS[status.level],
+            name=status.name,
+            message=status.message,
+            hardware_id=status.hardware_id,
+            values=values,
+        )
+    )
+    return msg
+
+
+def decode_status(msg: Any) -> list[NodeStatus]:
+    """-> the statuses of a ``DiagnosticArray`` written by :func:`encode_status` (others, from
+    other ROS nodes on ``/diagnostics``, raise :class:`MessageError`)."""
+    kind = "diagnostics"
+    if not isinstance(msg, DiagnosticArray):
+        raise MessageError(f"{kind}: expected diagnostic_msgs/DiagnosticArray")
+    names = {v: k for k, v in LEVELS.items()}
+    out = []
+    for i, status in enumerate(msg.status):
+        values = _status_values(status, f"{kind}: status[{i}]")
+        if status.level not in names:
+            raise MessageError(f"{kind}: status[{i}].level {status.level!r} is not OK/WARN/ERROR")
+        values.pop("schema")
+        out.append(
+            NodeStatus(
+                names[status.level], status.name, status.message, status.hardware_id, values
+            )
+        )
+    return out
+
+
 # ------------------------------------------------------------------ policy
 class PolicyMessage(NamedTuple):
-    """A decoded policy: its version, sha256 (hex), tensors and string metadata."""
+    """A decoded policy: its version, sha256 (hex), tensors and string metadata, and the
+    announcement's ``learner`` incarnation and ``announce`` counter (label only, outside the
+    payload: a resumed learner announces the same payload as the run it continues)."""
 
     version: int
     sha256: str
     tensors: dict[str, np.ndarray]
     metadata: dict[str, str]
+    learner: int = 0
+    announce: int = 0
+
+
+class PolicyLabel(NamedTuple):
+    """The policy message's label header, without the payload."""
+
+    version: int
+    sha256: str
+    learner: int = 0
+    announce: int = 0
 
 
 POLICY_FORMAT = "safetensors"
 
 
-def encode_policy(tensors: dict[str, np.ndarray], version: int, metadata: dict[str, str]):
+def _policy_label(version: int, digest: str, learner: int, announce: int) -> str:
+    label = f"{SCHEMA} kind=policy version={int(version)} format={POLICY_FORMAT} sha256={digest}"
+    if learner:
+        label += f" learner={int(learner)}"
+    if announce:
+        label += f" announce={int(announce)}"
+    return label
+
+
+def encode_policy(
+    tensors: dict[str, np.ndarray],
+    version: int,
+    metadata: dict[str, str],
+    learner: int = 0,
+    announce: int = 0,
+):
     """Safetensors payload (never pickle) in a ``UInt8MultiArray``; the one dimension's label
-    carries ``acpo/1 kind=policy version=V format=safetensors sha256=<hex>``."""
+    carries ``acpo/2 kind=policy version=V format=safetensors sha256=<hex>`` and, when not 0,
+    ``learner=L`` (the announcing learner's incarnation) and ``announce=n`` (how many times
+    this learner re-announced version V asking for the epoch from its boundary)."""
     from safetensors.numpy import save
 
     arrays = {k: np.asarray(v) for k, v in tensors.items()}
@@ -606,26 +766,38 @@ def encode_policy(tensors: dict[str, np.ndarray], version: int, metadata: dict[s
         metadata=metadata or None,  # safetensors 0.8 writes invalid JSON for ({}, metadata={})
     )
     digest = hashlib.sha256(payload).hexdigest()
-    label = f"{SCHEMA} kind=policy version={int(version)} format={POLICY_FORMAT} sha256={digest}"
     msg = UInt8MultiArray()
+    label = _policy_label(version, digest, learner, announce)
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(payload), stride=len(payload))]
     msg.data = payload
     return msg
 
 
-def decode_policy_header(msg: Any) -> tuple[int, str]:
-    """Check the policy message's layout and header; return ``(version, sha256)`` without
-    touching the payload (what a sim node needs to follow the policy version)."""
+def reannounce_policy(msg: Any, announce: int):
+    """The same policy message (same payload, no re-encoding) with another ``announce``."""
+    label = decode_policy_label(msg)
+    out = UInt8MultiArray()
+    size = len(msg.data)
+    text = _policy_label(label.version, label.sha256, label.learner, announce)
+    out.layout.dim = [MultiArrayDimension(label=text, size=size, stride=size)]
+    out.data = msg.data
+    return out
+
+
+def decode_policy_label(msg: Any) -> PolicyLabel:
+    """Check the policy message's layout and header; return its label's values without
+    touching the payload."""
     kind = "policy"
     if not isinstance(msg, UInt8MultiArray):
         raise MessageError(f"{kind}: expected std_msgs/UInt8MultiArray, got {type(msg).__name__}")
     dims = list(msg.layout.dim)
     if len(dims) != 1:
         raise MessageError(f"{kind}: layout.dim has {len(dims)} entries, expected 1")
-    pairs = _parse_pairs(dims[0].label, f"{kind}: layout.dim[0].label")
-    expected = {"kind", "version", "format", "sha256"}
-    if set(pairs) != expected:
-        raise MessageError(f"{kind}: header keys {sorted(pairs)}, expected {sorted(expected)}")
+    field = f"{kind}: layout.dim[0].label"
+    pairs = _parse_pairs(dims[0].label, field)
+    required = {"kind", "version", "format", "sha256"}
+    if not required <= set(pairs) or set(pairs) - required - {"learner", "announce"}:
+        raise MessageError(f"{kind}: header keys {sorted(pairs)}, expected {sorted(required)}")
     if pairs["kind"] != kind:
         raise MessageError(f"{kind}: message kind {pairs['kind']!r}, expected 'policy'")
     if pairs["format"] != POLICY_FORMAT:
@@ -633,12 +805,21 @@ def decode_policy_header(msg: Any) -> tuple[int, str]:
     digest = pairs["sha256"]
     if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
         raise MessageError(f"{kind}: header sha256 is not a hex digest")
-    version = _parse_int(pairs, "version", f"{kind}: layout.dim[0].label")
+    version = _parse_int(pairs, "version", field)
+    learner = _parse_int(pairs, "learner", field) if "learner" in pairs else 0
+    announce = _parse_int(pairs, "announce", field) if "announce" in pairs else 0
     if dims[0].size != len(msg.data) or dims[0].stride != len(msg.data):
         raise MessageError(f"{kind}: layout.dim[0] size/stride do not match the payload length")
     if dims[0].size > MAX_POLICY_BYTES:
         raise MessageError(f"{kind}: payload larger than {MAX_POLICY_BYTES} bytes")
-    return version, digest
+    return PolicyLabel(version, digest, learner, announce)
+
+
+def decode_policy_header(msg: Any) -> tuple[int, str]:
+    """Check the policy message's layout and header; return ``(version, sha256)`` without
+    touching the payload."""
+    label = decode_policy_label(msg)
+    return label.version, label.sha256
 
 
 def decode_policy(msg: Any) -> PolicyMessage:
@@ -646,9 +827,9 @@ def decode_policy(msg: Any) -> PolicyMessage:
     from safetensors import SafetensorError
     from safetensors.numpy import load
 
-    version, digest = decode_policy_header(msg)
+    label = decode_policy_label(msg)
     payload = bytes(msg.data)
-    if hashlib.sha256(payload).hexdigest() != digest:
+    if hashlib.sha256(payload).hexdigest() != label.sha256:
         raise MessageError("policy: payload sha256 does not match the header")
     try:
         tensors = load(payload)
@@ -658,7 +839,9 @@ def decode_policy(msg: Any) -> PolicyMessage:
     for name, tensor in tensors.items():
         if tensor.dtype.kind == "f" and not np.isfinite(tensor).all():
             raise MessageError(f"policy: tensor {name!r} has non-finite values")
-    return PolicyMessage(version, digest, tensors, metadata)
+    return PolicyMessage(
+        label.version, label.sha256, tensors, metadata, label.learner, label.announce
+    )
 
 
 def _safetensors_metadata(payload: bytes) -> dict[str, str]:

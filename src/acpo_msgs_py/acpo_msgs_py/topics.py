@@ -66,7 +66,8 @@ TOPICS: dict[str, Topic] = {
         "std_msgs/msg/UInt8MultiArray",
         "learner -> executor, sim",
         "latched",
-        "safetensors bytes; label 'acpo/1 kind=policy version=V format=safetensors sha256=H'",
+        "safetensors bytes; label 'acpo/2 kind=policy version=V format=safetensors sha256=H"
+        " learner=L announce=n'",
     ),
     "metrics": Topic(
         "learner/metrics",
@@ -75,11 +76,21 @@ TOPICS: dict[str, Topic] = {
         "inspection",
         "one status 'acpo_learner/epoch' per epoch: every update() statistic",
     ),
+    # Absolute, as ROS tools expect: every node of every namespace reports here.
+    "diagnostics": Topic(
+        "/diagnostics",
+        "diagnostic_msgs/msg/DiagnosticArray",
+        "every node -> anyone",
+        "inspection",
+        "one status per node and report: protocol state, what it waits for, counters",
+    ),
 }
 
 
 def resolve(key: str, namespace: str = DEFAULT_NAMESPACE) -> str:
-    """Fully qualified name of topic ``key`` in ``namespace`` (e.g. ``/acpo/sim/observation``)."""
+    """Fully qualified name of topic ``key`` in ``namespace`` (e.g. ``/acpo/sim/observation``);
+    an absolute topic (``/diagnostics``) is the same in every namespace."""
     if not namespace.startswith("/"):
         raise ValueError(f"namespace must be absolute, got {namespace!r}")
-    return f"{namespace.rstrip('/')}/{TOPICS[key].name}"
+    name = TOPICS[key].name
+    return name if name.startswith("/") else f"{namespace.rstrip('/')}/{name}"
