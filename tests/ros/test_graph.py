@@ -115,7 +115,7 @@ class Rogue:
         if kind == 0:  # no layout at all
             msg.data = self.rng.standard_normal(17).astype(np.float32)
         elif kind == 1:  # a near-valid header of the wrong schema version
-            label = "acpo/2 kind=observation seq=0 policy=0 sim=0 step=0"
+            label = "acpo/9 kind=observation seq=0 policy=0 sim=0 step=0"
             msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=3)]
             msg.data = [1.0, 2.0, 3.0]
         elif kind == 2:  # valid-looking observation full of NaN
@@ -148,7 +148,7 @@ class Rogue:
                 msg.data = self.rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
                 if kind % 2:
                     digest = "0" * 64
-                    label = f"acpo/1 kind=policy version=99 format=safetensors sha256={digest}"
+                    label = f"acpo/2 kind=policy version=99 format=safetensors sha256={digest}"
                     msg.layout.dim = [MultiArrayDimension(label=label, size=64, stride=64)]
                 pub.publish(msg)
             else:

@@ -17,6 +17,8 @@
     autostart: true
     inspection: true
     resend_period: 1.0
+    peer_timeout: 10.0
+    status_period: 1.0
 
 /**/acpo_learner:
   ros__parameters:
@@ -32,6 +34,9 @@
     tensorboard: true
     autostart: true
     num_sims: 1
+    resend_period: 2.0
+    peer_timeout: 10.0
+    status_period: 1.0
     total_steps: 10000000
     steps_per_epoch: 20000
     gamma: 0.99
@@ -58,6 +63,7 @@
     cost_limit: [25.0]
     jc_window: 50
     torch_threads: 1
+    grad_backend: auto
     rho: 0.01
     xi_lr: 0.1
     lambda_lr: 0.0002
@@ -67,6 +73,7 @@
     sigma_warmup_epochs: 50
     sigma_schedule: linear_warmup
     xi_init: neg_residual
+    policy_slack: fixed
     admm_update: per_epoch
     surrogate_scale: 1.0
     cost_clip: pessimistic_max
@@ -79,3 +86,5 @@
     steps_per_epoch: 20000
     policy_file: ''
     sim_id: 0
+    peer_timeout: 10.0
+    status_period: 1.0

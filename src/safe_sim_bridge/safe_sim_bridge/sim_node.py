@@ -7,10 +7,13 @@ A lifecycle node around :class:`~safe_sim_bridge.lockstep.LockstepSim`:
   exchange; **deactivate** pauses it (incoming actions are refused and counted); **cleanup**
   frees the env. ``autostart`` (default true) runs configure + activate at start-up, so a bare
   ``ros2 run`` works.
-* subscribes ``executor/action`` and ``learner/policy`` (latched; verified like the executor
-  does, then only its version is used); publishes ``sim/observation``, ``sim/transitions``,
+* subscribes ``executor/action`` (actions, and the executor's ``resync`` requests) and
+  ``learner/policy`` (latched; verified like the executor does; :class:`PolicyFollower` decides
+  which announcement is in force); publishes ``sim/observation``, ``sim/transitions``,
   ``sim/reward``, ``sim/cost`` and ``sim/episodes`` (topic names relative to the node's
-  namespace, QoS from :mod:`acpo_msgs_py.qos`).
+  namespace, QoS from :mod:`acpo_msgs_py.qos`), and its status on ``/diagnostics`` every
+  ``status_period``: what it waits for, WARN past ``peer_timeout`` or with a second publisher
+  of the policy or of actions, ERROR while a policy's settings contradict its own.
 
 Every decision is the core's; callbacks decode, make one call and publish what it returns.
 """
@@ -27,11 +30,21 @@ import gymnasium
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from acpo_msgs_py import codec, params
-from acpo_msgs_py.codec import MessageError
+from acpo_msgs_py.codec import MessageError, NodeStatus
 from acpo_msgs_py.qos import qos_for
 from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
-from safe_sim_bridge.lockstep import LockstepSim, SimConfig, StepOutput, option
+from safe_sim_bridge.lockstep import (
+    Announcement,
+    Decision,
+    LockstepSim,
+    Observation,
+    SimConfig,
+    StepOutput,
+    Watchdog,
+    option,
+    publisher_report,
+)
 
 
 @dataclass(frozen=True)
@@ -43,6 +56,25 @@ class SimNodeOptions:
     resend_period: float = option(
         1.0, "re-send an unanswered observation after this many seconds (0: never)", low=0.0
     )
+    peer_timeout: float = option(
+        10.0,
+        "report (log, /diagnostics WARN) after waiting this many seconds for a peer (0: never)",
+        low=0.0,
+    )
+    status_period: float = option(
+        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
+    )
+
+
+def announcement(msg: Any) -> Announcement:
+    """Decode and fully verify a policy message (sha256, safetensors) into an announcement."""
+    p = codec.decode_policy(msg)
+    return Announcement(p.learner, p.version, p.sha256, codec.sha_key(p.sha256), p.announce,
+                        p.metadata)  # fmt: skip
+
+
+#: Who may publish on the sim's subscriptions (in their order): one each.
+ROLES = ("executor", "learner")
 
 
 class SimNode(LifecycleNode):
@@ -53,16 +85,26 @@ class SimNode(LifecycleNode):
         self.options = params.read(self, SimNodeOptions)
         self.sim: LockstepSim | None = None
         self.active = False
-        self.pending_version: int | None = None
+        self.pending_policy: Announcement | None = None
         self.counters = {
             "actions_malformed": 0,
             "policy_malformed": 0,
+            "policy_refused": 0,
+            "policy_mismatch": 0,
             "actions_paused": 0,
             "observations_resent": 0,
+            "chunks_resent": 0,
         }
+        self._last_chunk: Any = None  # the epoch's last chunk, re-sent while waiting
+        self.mismatch = ""  # the settings disagreement that stops this sim, if any
         self._last_publish = 0.0
+        self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
+        self._last_status = 0.0
+        self._crowd = ""  # the last second-publisher report
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._timers: list[Any] = []
+        self._status_pub = None
         self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
         # A failed configure leaves the node unconfigured (and says why in the log).
         if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
@@ -84,6 +126,11 @@ class SimNode(LifecycleNode):
             self._pubs[key] = self.create_lifecycle_publisher(
                 msg_type, TOPICS[key].name, qos_for(key)
             )
+        self._status_pub = self.create_publisher(
+            codec.message_class(TOPICS["diagnostics"].msg_type),
+            TOPICS["diagnostics"].name,
+            qos_for("diagnostics"),
+        )
         self._subs = [
             self.create_subscription(
                 codec.message_class(TOPICS["action"].msg_type),
@@ -98,13 +145,15 @@ class SimNode(LifecycleNode):
                 qos_for("policy", reader=True),
             ),
         ]
-        if self.options.resend_period > 0:
-            # An executor that joins late (or a lost message) must not stall the lock-step.
-            self._timers = [self.create_timer(self.options.resend_period, self._on_resend)]
+        # One timer: re-sends (an executor that joins late, a lost message must not stall the
+        # lock-step), the watchdog and the status on /diagnostics.
+        periods = [p for p in (self.options.resend_period, self.options.status_period) if p > 0]
+        self._timers = [self.create_timer(min(periods), self._on_tick)]
         env = self.sim.env
         self.get_logger().info(
             f"configured {config.task} x{config.num_envs} (obs {env.obs_dim}, act {env.act_dim},"
-            f" costs {list(env.cost_names)}), sim_id {config.sim_id}"
+            f" costs {list(env.cost_names)}), sim_id {config.sim_id}, incarnation "
+            f"{self.sim.node:x}"
         )
         return TransitionCallbackReturn.SUCCESS
 
@@ -112,8 +161,10 @@ class SimNode(LifecycleNode):
         result = super().on_activate(state)
         with self._lock:
             self.active = True
-            if self.pending_version is not None:
-                self._start(self.pending_version)
+            self._watch.progress(time.monotonic())
+            if self.pending_policy is not None:
+                pending, self.pending_policy = self.pending_policy, None
+                self._offer(pending)
             elif self.sim is not None and (obs := self.sim.current_observation()) is not None:
                 self._publish_observation(obs)  # resume after a pause: re-send the waiting obs
         return result
@@ -136,9 +187,11 @@ class SimNode(LifecycleNode):
             self.destroy_subscription(sub)
         for pub in self._pubs.values():
             self.destroy_lifecycle_publisher(pub)
-        for timer in getattr(self, "_timers", []):
+        for timer in self._timers:
             self.destroy_timer(timer)
-        self._subs, self._pubs, self._timers = [], {}, []
+        if self._status_pub is not None:
+            self.destroy_publisher(self._status_pub)
+        self._subs, self._pubs, self._timers, self._status_pub = [], {}, [], None
         if self.sim is not None:
             self.sim.close()
             self.sim = None
@@ -149,21 +202,41 @@ class SimNode(LifecycleNode):
             self._handle_policy(msg)
 
     def _handle_policy(self, msg: Any) -> None:
+        if self.sim is None:
+            return
         try:  # fully verified (sha256, safetensors), so garbage cannot restart an epoch
-            version = codec.decode_policy(msg).version
+            offered = announcement(msg)
         except MessageError as err:
             self._reject("policy_malformed", err)
             return
         if not self.active:
-            self.pending_version = version
+            self.pending_policy = offered
             return
-        self._start(version)
+        self._offer(offered)
 
-    def _start(self, version: int) -> None:
-        self.pending_version = None
-        obs = self.sim.start_epoch(version)
-        if obs is not None:
+    def _sole_policy_publisher(self) -> bool:
+        return self._subs[1].get_publisher_count() <= 1
+
+    def _offer(self, offered: Announcement) -> None:
+        decision, obs = self.sim.offer_policy(offered, self._sole_policy_publisher())
+        self._decided(decision, offered, obs)
+
+    def _decided(self, decision: Decision, offered: Announcement, obs: Any) -> None:
+        log = self.get_logger()
+        if decision.kind == "start":
+            self.mismatch = ""
+            self._watch.progress(time.monotonic())
+            log.info(f"epoch {offered.version}, attempt {self.sim.attempt:x}: {decision.reason}")
             self._publish_observation(obs)
+        elif decision.kind == "mismatch":
+            self.counters["policy_mismatch"] += 1
+            text = f"settings mismatch with {offered.describe()}: {decision.reason}"
+            if text != self.mismatch:
+                log.error(f"{text}; refusing it (nothing is trained until the settings agree)")
+            self.mismatch = text
+        elif decision.kind in ("refuse", "defer"):
+            self.counters["policy_refused"] += decision.kind == "refuse"
+            log.warning(f"policy {decision.kind}d: {decision.reason}", throttle_duration_sec=5.0)
 
     def _on_action(self, msg: Any) -> None:
         with self._lock:
@@ -174,6 +247,9 @@ class SimNode(LifecycleNode):
             return
         env = self.sim.env
         try:
+            if codec.header_kind(msg) == "resync":
+                self._handle_resync(codec.decode_resync(msg))
+                return
             header, action, logp = codec.decode_action(msg, env.num_envs, env.act_dim)
         except MessageError as err:
             self._reject("actions_malformed", err)
@@ -181,53 +257,137 @@ class SimNode(LifecycleNode):
         if not self.active:
             self.counters["actions_paused"] += 1
             return
-        reason = self.sim.check(header.seq, header.policy, header.sim)
+        reason = self.sim.check(header)
         if reason is not None:
             self.sim.counters[reason] += 1
             return
         self._publish_step(self.sim.apply(action, logp))
 
-    def _on_resend(self) -> None:
+    def _handle_resync(self, header: codec.Header) -> None:
+        if not self.active:
+            self.counters["actions_paused"] += 1
+            return
+        old = self.sim.attempt
+        obs = self.sim.resync(header)
+        if obs is not None:
+            self.get_logger().info(
+                f"executor {header.node:x} cannot continue attempt {old:x} at step "
+                f"{header.step}: epoch {obs.policy} restarted from its boundary (attempt "
+                f"{obs.attempt:x})"
+            )
+            self._publish_observation(obs)
+
+    def _on_tick(self) -> None:
         with self._lock:
-            if not self.active or self.sim is None:
+            if self.sim is None:
                 return
-            waited = time.monotonic() - self._last_publish
-            obs = self.sim.current_observation()
-            if obs is not None and waited >= self.options.resend_period:
-                self.counters["observations_resent"] += 1
-                self._publish_observation(obs)
+            now = time.monotonic()
+            if self.active:
+                retried = self.sim.retry_policy(self._sole_policy_publisher())
+                if retried is not None:
+                    self._decided(*retried)
+                obs = self.sim.current_observation()
+                period = self.options.resend_period
+                if period > 0 and now - self._last_publish >= period:
+                    if obs is not None:
+                        self.counters["observations_resent"] += 1
+                        self._publish_observation(obs, progress=False)
+                    elif self.sim.epoch_complete and self._last_chunk is not None:
+                        # A learner that lost the epoch's tail sees it now (or a gap).
+                        self.counters["chunks_resent"] += 1
+                        self._pubs["transitions"].publish(self._last_chunk)
+                        self._last_publish = now
+            if now - self._last_status >= self.options.status_period:
+                self._last_status = now
+                self._report(now)
+
+    # ------------------------------------------------------------------ status
+    def _waiting_for(self) -> str:
+        sim = self.sim
+        if not self.active:
+            return "inactive (lifecycle): refusing actions"
+        if sim.awaiting:
+            return (
+                f"an action for seq {sim.seq} (epoch {sim.version}, step {sim.step_index}/"
+                f"{sim.steps_per_version}, attempt {sim.attempt:x}) from the executor"
+            )
+        if sim.version is None:
+            return f"a policy on {self._subs[1].topic_name}"
+        return f"policy {sim.version + 1} (epoch {sim.version} complete) from the learner"
+
+    def _report(self, now: float) -> None:
+        sim, log = self.sim, self.get_logger()
+        waiting = self._waiting_for()
+        waited = self._watch.waited(now)
+        level, message = "OK", f"waiting for {waiting}"
+        reports = [
+            publisher_report(self, sub, role) for sub, role in zip(self._subs, ROLES, strict=True)
+        ]
+        crowd = "; ".join(r for r in reports if r)
+        if crowd and crowd != self._crowd:
+            log.warning(crowd)
+        self._crowd = crowd
+        if self.active and self._watch.overdue(now):
+            log.warning(f"waited {waited:.1f} s for {waiting}")
+        if self.active and self.options.peer_timeout and waited >= self.options.peer_timeout:
+            level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
+        if crowd:
+            level, message = "WARN", f"{message}; {crowd}"
+        if self.mismatch:
+            level, message = "ERROR", self.mismatch
+        values = {
+            "incarnation": f"{sim.node:x}",
+            "epoch": str(sim.version),
+            "learner": f"{sim.learner:x}",
+            "attempt": f"{sim.attempt:x}",
+            "step": str(sim.step_index),
+            "seq": str(sim.seq),
+            "waited_s": f"{waited:.1f}",
+            **{k: str(v) for k, v in self.all_counters().items()},
+        }
+        status = NodeStatus(level, self.get_fully_qualified_name(), message, "sim", values)
+        self._status_pub.publish(codec.encode_status(status, self.get_clock().now().to_msg()))
 
     # ------------------------------------------------------------------ publishing
-    def _publish_observation(self, obs: Any) -> None:
-        sim_id = self.sim.config.sim_id
-        msg = codec.encode_observation(obs.obs, obs.seq, obs.policy, sim_id, obs.step)
+    def _publish_observation(self, obs: Observation, progress: bool = True) -> None:
+        sim = self.sim
+        msg = codec.encode_observation(
+            obs.obs, obs.seq, obs.policy, sim.config.sim_id, obs.step, node=sim.node, **obs.ids()
+        )
         self._pubs["observation"].publish(msg)
-        self._last_publish = time.monotonic()
+        self._last_publish = now = time.monotonic()
+        if progress:
+            self._watch.progress(now)
 
     def _publish_step(self, out: StepOutput) -> None:
         sim = self.sim
         sim_id, version = sim.config.sim_id, int(sim.version)
+        ids = {"learner": sim.learner, "sha": sim.sha, "attempt": sim.attempt, "node": sim.node}
         if self.options.inspection:
-            self._pubs["reward"].publish(codec.encode_reward(out.reward, out.seq, version, sim_id))
-            self._pubs["cost"].publish(codec.encode_cost(out.cost, out.seq, version, sim_id))
+            self._pubs["reward"].publish(
+                codec.encode_reward(out.reward, out.seq, version, sim_id, **ids)
+            )
+            self._pubs["cost"].publish(
+                codec.encode_cost(out.cost, out.seq, version, sim_id, **ids)
+            )
         if out.chunk is not None:
             c = out.chunk
-            self._pubs["transitions"].publish(
-                codec.encode_transitions(
-                    c.obs,
-                    c.next_obs,
-                    c.action,
-                    c.logp,
-                    c.reward,
-                    c.cost,
-                    c.terminated,
-                    c.truncated,
-                    seq=c.seq,
-                    policy=c.policy,
-                    sim=sim_id,
-                    step=c.step,
-                )
+            self._last_chunk = chunk_msg = codec.encode_transitions(
+                c.obs,
+                c.next_obs,
+                c.action,
+                c.logp,
+                c.reward,
+                c.cost,
+                c.terminated,
+                c.truncated,
+                seq=c.seq,
+                policy=c.policy,
+                sim=sim_id,
+                step=c.step,
+                **ids,
             )
+            self._pubs["transitions"].publish(chunk_msg)
         if out.episodes:
             records = [
                 codec.EpisodeRecord(sim_id, e.env, e.policy, e.ret, e.length, e.cost)
@@ -240,6 +400,7 @@ class SimNode(LifecycleNode):
         if out.observation is not None:
             self._publish_observation(out.observation)
         elif sim.epoch_complete:
+            self._watch.progress(time.monotonic())
             self.get_logger().info(
                 f"epoch of policy {version} complete; counters {self.all_counters()}"
             )

@@ -9,13 +9,22 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
 * **configure** builds the algorithm (resuming if asked); **activate** publishes the current
   policy, latched on ``learner/policy`` (version = epoch); **deactivate** pauses training and
   checkpoints (chunks keep being assembled); **cleanup**/**shutdown** checkpoint and close;
-* ``sim/transitions`` chunks are checked (decoding, sim id, policy version, step index) and
-  appended to the epoch; anything malformed, stale (older version), from the future,
-  duplicated or out of order is counted in ``ros/*`` metrics and never trained on;
+* every policy it publishes carries its incarnation (random, new at each start) and the
+  shared settings (task, num_envs, num_sims, seed, steps_per_epoch) that sim and executor check;
+* ``sim/transitions`` chunks are checked (decoding, sim id, learner incarnation, policy version
+  and digest, epoch attempt, step index) and assembled per sim
+  (:class:`~safe_sim_bridge.lockstep.EpochAssembly`); anything malformed, stale (older version),
+  from the future, from another learner, from a dead attempt, duplicated or out of order is
+  counted in ``ros/*`` metrics and never trained on. A sim that restarts its epoch discards its
+  old attempt's steps; a gap (a lost chunk) makes the learner re-announce its policy with a
+  higher ``announce``, which restarts the epoch from its boundary;
 * when the epoch is complete, the update runs on the node's own update thread (message,
   parameter and lifecycle callbacks keep flowing on any executor), then the metrics go out as a
   ``diagnostic_msgs/DiagnosticArray`` on ``learner/metrics``, a checkpoint is written, and the
-  next policy version is published. ``done`` completes when ``total_steps`` are trained.
+  next policy version is published. ``done`` completes when ``total_steps`` are trained;
+* its status goes to ``/diagnostics`` every ``status_period``; after ``peer_timeout`` without
+  a chunk it says so (log, WARN) and re-announces the policy, and after three such timeouts in
+  a row it asks for the epoch from its boundary again.
 """
 
 from __future__ import annotations
@@ -24,12 +33,10 @@ import dataclasses
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
-import numpy as np
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
 
@@ -44,10 +51,17 @@ from acpo_learner.runner import (
     task_spec,
 )
 from acpo_msgs_py import codec, params
-from acpo_msgs_py.codec import MessageError
+from acpo_msgs_py.codec import MessageError, NodeStatus
 from acpo_msgs_py.qos import qos_for
 from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
+from safe_sim_bridge.lockstep import (
+    EpochAssembly,
+    Watchdog,
+    announced_settings,
+    new_incarnation,
+    publisher_report,
+)
 
 TRANSITION_FIELDS = tuple(f.name for f in dataclasses.fields(Transition))
 
@@ -65,6 +79,21 @@ class LearnerNodeOptions:
         "sims feeding this learner (sim_id 0..num_sims-1); num_envs counts all their envs",
         low=1,
     )
+    resend_period: float = option(
+        2.0,
+        "re-publish the current policy after this many seconds without a transition chunk "
+        "(a flood may have pushed it out of a reader's queue; 0: never)",
+        low=0.0,
+    )
+    peer_timeout: float = option(
+        10.0,
+        "report (log, /diagnostics WARN) after waiting this many seconds for transitions "
+        "(0: never); three in a row restart the epoch from its boundary",
+        low=0.0,
+    )
+    status_period: float = option(
+        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
+    )
 
 
 COUNTERS = (
@@ -72,11 +101,21 @@ COUNTERS = (
     "chunks_malformed",
     "chunks_stale",
     "chunks_future",
+    "chunks_foreign",
+    "chunks_wrong_attempt",
+    "chunks_restarted",
     "chunks_duplicate",
     "chunks_out_of_order",
     "chunks_wrong_sim",
     "chunks_overflow",
+    "steps_discarded",
+    "policy_reannounced",
+    "epochs_restarted",
 )
+ACCEPTED = ("chunks_accepted", "chunks_restarted")
+#: Re-announcements after a timeout (no chunk for ``peer_timeout``) before the learner asks
+#: for the epoch from its boundary again (a chunk lost at the end of an epoch shows no gap).
+REMINDERS_BEFORE_RESTART = 3
 
 
 class LearnerNode(LifecycleNode):
@@ -90,12 +129,20 @@ class LearnerNode(LifecycleNode):
         self.session: TrainingSession | None = None
         self.done = Future()
         self.active = False
+        self.node = new_incarnation()
         self.counters = dict.fromkeys(COUNTERS, 0)
+        self.repeated = 0  # chunks re-sent by a sim waiting for the next policy
         self.records: list[dict[str, Any]] = []  # this process's epochs, as written
         self._lock = threading.Lock()
-        self._next_step: list[int] = []  # per sim: the epoch step index expected next
-        self._staging: list[deque] = []  # per sim: steps waiting for the other sims' same step
-        self._ready = False
+        self.assembly: EpochAssembly | None = None
+        self._policy_msg: Any = None  # the policy announced last (re-announced as it is)
+        self._announce = 0
+        self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
+        self._reminders = 0
+        self._crowd = ""
+        self._last_status = 0.0
+        self._last_resend = 0.0
+        self._status_pub = None
         self._epoch_start = time.perf_counter()
         self._update_wanted = threading.Event()
         self._stopping = False
@@ -116,6 +163,9 @@ class LearnerNode(LifecycleNode):
         except (ValueError, KeyError, FileNotFoundError, gymnasium.error.Error) as err:
             self.get_logger().error(f"configure failed: {err}")
             return TransitionCallbackReturn.FAILURE
+        except Exception as err:  # e.g. an unreadable checkpoint: say so, in one line
+            self.get_logger().error(f"configure failed: {type(err).__name__}: {err}")
+            return TransitionCallbackReturn.FAILURE
         self.run = run
         self.steps_per_version = algo_config.steps_per_epoch // run.num_envs
         sims = self.options.num_sims
@@ -123,12 +173,17 @@ class LearnerNode(LifecycleNode):
             self.get_logger().error(f"num_envs={run.num_envs} is not a multiple of num_sims")
             return TransitionCallbackReturn.FAILURE
         self.envs_per_sim = run.num_envs // sims
-        self._next_step = [0] * sims
-        self._staging = [deque() for _ in range(sims)]
+        self.assembly = EpochAssembly(sims, self.steps_per_version)
         for key in ("policy", "metrics"):
             self._pubs[key] = self.create_lifecycle_publisher(
                 codec.message_class(TOPICS[key].msg_type), TOPICS[key].name, qos_for(key)
             )
+        self._status_pub = self.create_publisher(
+            codec.message_class(TOPICS["diagnostics"].msg_type),
+            TOPICS["diagnostics"].name,
+            qos_for("diagnostics"),
+        )
+        self._timer = self.create_timer(self.options.status_period, self._on_tick)
         self._sub = self.create_subscription(
             codec.message_class(TOPICS["transitions"].msg_type),
             TOPICS["transitions"].name,
@@ -140,19 +195,22 @@ class LearnerNode(LifecycleNode):
         algo = self.session.algo
         self.get_logger().info(
             f"configured {run.algorithm} on {run.task} (epoch {algo.epoch}/"
-            f"{self.session.total_epochs}, run dir {run.run_dir})"
+            f"{self.session.total_epochs}, run dir {run.run_dir}, incarnation {self.node:x})"
         )
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         result = super().on_activate(state)
         self.active = True
+        self._watch.progress(time.monotonic())
         if self.session.done:
             self.done.set_result(True)
-        elif self._ready:
+        elif self.assembly.ready:
             self._update_wanted.set()
-        else:
+        elif self._policy_msg is None:
             self._publish_policy()
+        else:
+            self._reannounce(restart=False, why="activated again")
         return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -194,47 +252,30 @@ class LearnerNode(LifecycleNode):
             return
         h = chunk.header
         with self._lock:
-            algo = self.session.algo
-            if h.sim >= self.options.num_sims:
-                self._count("chunks_wrong_sim")
-            elif h.policy < algo.epoch or (h.policy == algo.epoch and self._ready):
-                self._count("chunks_stale")
-            elif h.policy > algo.epoch:
-                self._count("chunks_future")
-            elif h.step < self._next_step[h.sim]:
-                self._count("chunks_duplicate")
-            elif h.step > self._next_step[h.sim]:
-                self._count("chunks_out_of_order")
-            elif h.step + chunk.steps > self.steps_per_version:
-                self._count("chunks_overflow")
-            else:
-                self._record(chunk)
-                if algo.epoch_ready:
-                    self._ready = True
-                    if self.active:
-                        self._update_wanted.set()
-
-    def _record(self, chunk: codec.TransitionChunk) -> None:
-        """Stage the chunk's steps; record every vector step that all sims have delivered
-        (sim j's envs are columns j*N .. j*N+N-1 of the learner's vector)."""
-        sim = chunk.header.sim
-        fields = TRANSITION_FIELDS
-        self._staging[sim].extend(
-            Transition(**{f: getattr(chunk, f)[t] for f in fields}) for t in range(chunk.steps)
-        )
-        self._next_step[sim] += chunk.steps
-        self.counters["chunks_accepted"] += 1
-        algo = self.session.algo
-        while all(self._staging):
-            steps = [queue.popleft() for queue in self._staging]
-            if len(steps) == 1:
-                algo.record(steps[0])
-            else:
-                algo.record(
-                    Transition(
-                        **{f: np.concatenate([getattr(s, f) for s in steps]) for f in fields}
-                    )
+            assembly = self.assembly
+            outcome, lost = assembly.add(h, chunk, chunk.steps)
+            if outcome == "chunks_repeated":  # a harmless re-send of the last epoch's tail
+                self.repeated += 1
+                return
+            self.counters[outcome] += 1
+            if outcome in ACCEPTED:
+                self.counters["chunks_accepted"] += outcome == "chunks_restarted"
+                self._watch.progress(time.monotonic())
+                self._reminders = 0
+            if outcome == "chunks_restarted":
+                self.counters["steps_discarded"] += lost
+                self.get_logger().info(
+                    f"sim {h.sim} (incarnation {h.node:x}) restarted epoch {h.policy} from its "
+                    f"boundary (attempt {h.attempt:x}): discarded {lost} vector steps of its "
+                    "previous attempt"
                 )
+            elif outcome == "chunks_out_of_order":
+                self._reannounce(
+                    restart=True,
+                    why=f"sim {h.sim} skipped to step {h.step} (at {assembly.steps[h.sim]})",
+                )
+            if assembly.ready and outcome in ACCEPTED and self.active:
+                self._update_wanted.set()
 
     def _count(self, counter: str, err: Exception | None = None) -> None:
         self.counters[counter] += 1
@@ -259,18 +300,21 @@ class LearnerNode(LifecycleNode):
                 return
 
     def _on_update(self) -> None:
-        if not (self._ready and self.active) or self.session is None:
+        if self.session is None or not (self.assembly.ready and self.active):
             return
         session = self.session
         rollout_time = time.perf_counter() - self._epoch_start
+        self.get_logger().info(f"epoch {session.algo.epoch}: rollout complete, updating")
+        # Complete parts are never changed again (every chunk of this version is stale now).
+        for step in self.assembly.steps_in_order(TRANSITION_FIELDS):
+            session.algo.record(Transition(**step))
         record = session.update()
         elapsed = time.perf_counter() - self._epoch_start
         record.update(epoch_timing(session.algo.config.steps_per_epoch, rollout_time, elapsed))
         record.update({f"ros/{k}": float(v) for k, v in self.counters.items()})
         session.end_epoch(record)
-        with self._lock:
-            self._next_step = [0] * self.options.num_sims
-            self._ready = False
+        with self._lock:  # the epoch is trained: its chunks are repeats from now on
+            self.assembly.expect(self.node, session.algo.epoch, 0)
         self.records.append(record)
         stats = {k: v for k, v in record.items() if k != "epoch"}
         self._pubs["metrics"].publish(
@@ -291,11 +335,118 @@ class LearnerNode(LifecycleNode):
             self._publish_policy()
 
     def _publish_policy(self) -> None:
-        algo = self.session.algo
-        tensors, metadata = algo.policy.to_message_parts(self.run.seed)
+        algo, run = self.session.algo, self.run
+        tensors, metadata = algo.policy.to_message_parts(run.seed)
         metadata["algorithm"] = algo.name
+        metadata.update(
+            announced_settings(
+                run.task,
+                run.num_envs,
+                self.options.num_sims,
+                run.seed,
+                algo.config.steps_per_epoch,
+            )
+        )
+        msg = codec.encode_policy(tensors, algo.epoch, metadata, learner=self.node)
+        with self._lock:
+            self._announce = 0
+            self._policy_msg = msg
+            sha = codec.sha_key(codec.decode_policy_label(msg).sha256)
+            self.assembly.expect(self.node, algo.epoch, sha)
+            self._watch.progress(time.monotonic())
+            self._reminders = 0
         self._epoch_start = time.perf_counter()
-        self._pubs["policy"].publish(codec.encode_policy(tensors, algo.epoch, metadata))
+        self._pubs["policy"].publish(msg)
+
+    def _reannounce(self, restart: bool, why: str) -> None:
+        """Publish the current policy again; ``restart``: with a higher ``announce``, which
+        makes every sim restart the epoch from its boundary (the partial epoch is dropped)."""
+        if self._policy_msg is None:
+            return
+        self.counters["policy_reannounced"] += 1
+        if restart:
+            self._announce += 1
+            self.counters["epochs_restarted"] += 1
+            lost = self.assembly.discard()
+            self.counters["steps_discarded"] += lost
+            self._policy_msg = codec.reannounce_policy(self._policy_msg, self._announce)
+        self.get_logger().warning(
+            f"{why}: re-announcing policy {self.assembly.version}"
+            + (
+                f" asking for the epoch from its boundary (dropped {lost} steps)"
+                if restart
+                else ""
+            )
+        )
+        self._pubs["policy"].publish(self._policy_msg)
+
+    # ------------------------------------------------------------------ status
+    def _on_tick(self) -> None:
+        with self._lock:
+            if self.session is None:
+                return
+            now, log = time.monotonic(), self.get_logger()
+            assembly = self.assembly
+            updating = assembly.ready or self.session.updating
+            waited = self._watch.waited(now)
+            steps = "/".join(str(k) for k in assembly.steps)
+            if not self.active:
+                waiting = "activation (lifecycle inactive)"
+            elif updating:
+                waiting = f"nothing (updating epoch {assembly.version})"
+            else:
+                waiting = (
+                    f"transitions of epoch {assembly.version} (have {steps} of "
+                    f"{self.steps_per_version} vector steps per sim)"
+                )
+            level, message = "OK", f"waiting for {waiting}"
+            crowd = self._publishers_report()
+            if crowd and crowd != self._crowd:
+                log.warning(crowd)
+            self._crowd = crowd
+            if self.active and not updating:
+                resend = self.options.resend_period
+                since = max(self._watch.since, self._last_resend)
+                if resend and self._policy_msg is not None and now - since >= resend:
+                    self._last_resend = now
+                    self.counters["policy_reannounced"] += 1
+                    self._pubs["policy"].publish(self._policy_msg)
+                if self._watch.overdue(now):
+                    self._reminders += 1
+                    restart = self._reminders >= REMINDERS_BEFORE_RESTART
+                    if restart:
+                        self._reminders = 0
+                    self._reannounce(restart, f"waited {waited:.1f} s for {waiting}")
+                if self.options.peer_timeout and waited >= self.options.peer_timeout:
+                    level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
+            else:
+                self._watch.progress(now)
+            if crowd:
+                level, message = "WARN", f"{message}; {crowd}"
+            values = {
+                "incarnation": f"{self.node:x}",
+                "epoch": str(self.session.algo.epoch),
+                "announce": str(self._announce),
+                "steps": steps,
+                "waited_s": f"{waited:.1f}",
+                **{k: str(v) for k, v in self.counters.items()},
+            }
+            status = NodeStatus(level, self.get_fully_qualified_name(), message, "", values)
+            self._status_pub.publish(codec.encode_status(status, self.get_clock().now().to_msg()))
+
+    def _publishers_report(self) -> str:
+        """Who else publishes policies, or more transition streams than there are sims."""
+        policy = self._pubs["policy"].topic_name
+        report = ""
+        if self.count_publishers(policy) > 1:
+            infos = self.get_publishers_info_by_topic(policy)
+            names = sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos)
+            report = f"{len(names)} publishers on {policy} (only this learner may publish): "
+            report += ", ".join(names)
+        if self._sub is not None and self._sub.get_publisher_count() > self.options.num_sims:
+            extra = publisher_report(self, self._sub, "sims")
+            report = f"{report}; {extra}" if report else extra
+        return report
 
 
 def main(args: list[str] | None = None) -> int:
