@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import rclpy
 from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -134,12 +135,12 @@ def test_ros_parameters_refuse_non_finite_values(context):
             params.read(node, ACPOConfig)
     finally:
         node.destroy_node()
-    # A ranged scalar: ROS refuses it when it is declared, as a ValueError naming it.
+    # A ranged scalar: ROS itself refuses it when it is declared (NaN is in no range).
     node = Node(
         "nan_scalar", context=context, parameter_overrides=[Parameter("gamma", value=math.nan)]
     )
     try:
-        with pytest.raises(ValueError, match=r"^parameter gamma: .*nan"):
+        with pytest.raises(InvalidParameterValueException, match=r"gamma out of range.*nan"):
             params.declare(node, ACPOConfig)
     finally:
         node.destroy_node()
@@ -195,7 +196,8 @@ def test_the_learner_node_does_not_configure_in_a_run_dir_in_use(tmp_path, conte
 @pytest.mark.parametrize(
     "parameter, message",
     [
-        ("gamma:=.nan", "parameter gamma: "),
+        ("gamma:=.nan", "learner_node: error: Invalid parameter value (nan)"),
+        ("gamma:=abc", "learner_node: error: Trying to set parameter 'gamma' to 'abc'"),
         ("cost_limit:=[.nan]", "configure failed: cost_limit=(nan,) is not a finite number"),
         ("algorithm:=nope", "unknown algorithm 'nope'"),
     ],

@@ -6,9 +6,9 @@ floating-point range enforced by ROS on every set, and the allowed choices in
 ``additional_constraints``. Fields are declared read-only by default: a change needs a restart
 (reconfigure through the lifecycle), which is what ``ros2 param set`` then reports.
 
-Bad values are ``ValueError``: a start-up value ROS refuses (out of range, wrong type) from
-:func:`declare`, and from :func:`read` NaN or an infinity (in scalars and arrays alike, ranged
-or not) or whatever the dataclass's own validation refuses.
+A start-up value out of its range or of the wrong type makes :func:`declare` raise rclpy's
+``ParameterException``; :func:`read` raises ``ValueError`` for NaN or an infinity (in scalars
+and arrays alike, ranged or not) and for whatever the dataclass's own validation refuses.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
 T = TypeVar("T")
 
@@ -94,11 +93,7 @@ def declare(node: Any, cls: type, read_only: bool = True, exclude: tuple[str, ..
     for f in dataclasses.fields(cls):
         if f.name in exclude or node.has_parameter(f.name):
             continue
-        try:
-            node.declare_parameter(f.name, _ros_value(_default(f)), _descriptor(cls, f, read_only))
-        except (InvalidParameterValueException, InvalidParameterTypeException) as err:
-            reason = str(err).removesuffix(f": {f.name}")  # rclpy appends the name
-            raise ValueError(f"parameter {f.name}: {reason}") from None
+        node.declare_parameter(f.name, _ros_value(_default(f)), _descriptor(cls, f, read_only))
 
 
 def read(node: Any, cls: type[T], **extra: Any) -> T:

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
@@ -81,15 +82,15 @@ def run_node(
     """Build the node, spin it until Ctrl-C/SIGTERM (or until its ``done`` future completes,
     if it has one), then ``close()`` it (if it can) and shut down. Returns 1 without spinning
     when ``configured(node)`` is False (an autostart whose configure failed: the log says
-    why), 2 when building the node raises ``ValueError`` (a bad parameter: one line on
-    stderr)."""
+    why), 2 when building the node raises ``ValueError`` or rclpy's ``ParameterException`` (a
+    bad parameter: one line on stderr)."""
     rclpy.init(
         args=args if args is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
     )
     try:
         node = make_node()
-    except ValueError as err:  # a bad parameter value (params.declare/read say which)
+    except (ValueError, ParameterException) as err:  # a bad parameter: say which, in one line
         print(f"{os.path.basename(sys.argv[0])}: error: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
