@@ -555,9 +555,11 @@ class TrainingSession:
         try:
             if not self.updating and self.algo.epoch > self.saved_epoch:
                 self.save()
-            self.writer.close()
         finally:
-            self.lock.release()
+            try:
+                self.writer.close()
+            finally:
+                self.lock.release()
 
 
 def train(
@@ -631,10 +633,12 @@ def train(
                 bar.update(algo.epoch * steps_per_epoch - bar.n)
                 bar.set_postfix(**progress_fields(record))
     finally:
-        if bar is not None:
-            bar.close()
-        session.close()
-        env.close()
+        try:
+            if bar is not None:
+                bar.close()
+            session.close()
+        finally:
+            env.close()
     return records
 
 
