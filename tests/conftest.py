@@ -14,3 +14,7 @@ import tempfile
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"))
+# grad_backend='auto' resolves to the eager closed-form backend in the suite: it builds
+# hundreds of short-lived learners, each of which would otherwise run torch.compile. The
+# compiled backend has its own tests (tests/learner/test_grad_backends.py).
+os.environ.setdefault("ACPO_GRAD_BACKEND", "hand")

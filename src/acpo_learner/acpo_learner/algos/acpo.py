@@ -28,10 +28,10 @@ from acpo_learner.algos.base import (
     Algorithm,
     Batch,
     EpochContext,
-    HandActorLoss,
     HandGradient,
     OnPolicyConfig,
     PolicyEval,
+    PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_and_slope,
     cost_surrogate_and_slope,
@@ -249,6 +249,10 @@ class ACPO(Algorithm):
         self.admm = ADMMState(
             xi=np.zeros(k), lam=np.full(k, config.lambda_init), initialized=False
         )
+        self.loss = PolicyLoss(  # consts: the shift (K,) and σ
+            lambda mb, pe, shift, sigma: acpo_actor_loss(mb, pe, config, shift, sigma),
+            lambda mb, pe, shift, sigma: acpo_loss_and_gradient(mb, pe, config, shift, sigma),
+        )
 
     def _cost_surrogate(self, batch: Batch) -> np.ndarray:
         pe = self.core.evaluate(batch)
@@ -267,34 +271,34 @@ class ACPO(Algorithm):
         batch, stats = core.prepare_batch()
         s_c_before = self._cost_surrogate(batch)
         last_info: dict[str, np.ndarray] = {}
-        residual = np.zeros_like(offset)
 
-        def admm(_: int | None = None) -> None:
-            nonlocal last_info, residual
+        def admm(_: int | None = None) -> np.ndarray:
+            """One ADMM step at the current policy (skipped without Ĵ_c); returns L̂."""
+            nonlocal last_info
             residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
             if ctx.jc_valid:
                 self.admm, last_info = admm_step(self.admm, residual, cfg, sigma)
+            return residual
 
-        # ξ and λ are constants of the policy loop (they change between passes only with
-        # admm_update=per_pass): the shift is recomputed only when the ADMM state changes.
-        shift: dict[str, Any] = {}
+        # The policy loop's constants, read at the start of each pass: ξ and λ change
+        # between passes only with admm_update=per_pass.
+        sigma_t = torch.tensor(sigma, dtype=torch.float32)
+        exact = cfg.policy_slack == "exact"
 
-        def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
-            if shift.get("state") is not self.admm:
-                shift["state"] = self.admm
-                shift["value"] = proximal_shift(
-                    offset, self.admm.xi, self.admm.lam, cfg.rho, cfg.policy_slack == "exact"
-                )
-            return acpo_loss_and_gradient(mb, pe, cfg, shift["value"], sigma)
+        def consts() -> tuple[torch.Tensor, torch.Tensor]:
+            shift = proximal_shift(offset, self.admm.xi, self.admm.lam, cfg.rho, exact)
+            return shift, sigma_t
 
         per_pass = cfg.admm_update == "per_pass"
         stats.update(
-            core.policy_loop(batch, HandActorLoss(loss), on_pass_end=admm if per_pass else None)
+            core.policy_loop(
+                batch, self.loss, on_pass_end=admm if per_pass else None, consts=consts
+            )
         )
-        if not per_pass:
-            admm()
-        else:
+        if per_pass:
             residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
+        else:
+            residual = admm()
         s_c_after = self._cost_surrogate(batch)
         w = self.admm.lam + cfg.rho * (residual + self.admm.xi)
         k = core.num_costs

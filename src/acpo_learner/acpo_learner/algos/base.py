@@ -22,6 +22,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from acpo_learner.algos.compiled import (
+    BACKENDS,
+    CompiledStep,
+    CompileUnavailable,
+    resolve_backend,
+)
 from acpo_learner.config import option, validate
 from acpo_learner.core.buffer import Episode, RolloutBuffer, Transition, gae
 from acpo_learner.core.episodes import EpisodeWindow
@@ -74,6 +80,13 @@ class OnPolicyConfig:
     cost_limit: tuple[float, ...] = option((25.0,), "episode cost limit b (one, or one per cost)")
     jc_window: int = option(50, "finished episodes in the J_c window", low=1)
     torch_threads: int = option(1, "torch intra-op threads (1 is fastest for 64-64 nets)", low=1)
+    grad_backend: str = option(
+        "auto",
+        "how a minibatch step is computed: 'compiled' (torch.compile of the whole step), "
+        "'hand' (eager, closed-form gradients), 'autograd' (eager, the reference losses "
+        "through autograd); 'auto' = $ACPO_GRAD_BACKEND, else compiled",
+        choices=BACKENDS,
+    )
 
     def __post_init__(self) -> None:
         validate(self)
@@ -167,6 +180,31 @@ class HandActorLoss:
 
     def __call__(self, mb: Batch, pe: PolicyEval) -> HandGradient:
         return self.fn(mb, pe)
+
+
+@dataclass(frozen=True)
+class PolicyLoss:
+    """An algorithm's actor loss, written once as a differentiable function, and optionally
+    its closed-form gradient. Built once per learner (so the compiled step is built once);
+    the per-epoch constants (a multiplier, ACPO's shift) are passed to
+    :meth:`OnPolicyCore.policy_loop` as tensors.
+
+    * ``reference(mb, pe, *consts) -> (loss, stats)``: what the ``autograd`` and
+      ``compiled`` backends differentiate;
+    * ``hand(mb, pe, *consts) -> HandGradient``: the ``hand`` backend (the loss's gradient in
+      logp, mean and log σ, written out; checked against ``reference`` by a test).
+    """
+
+    reference: Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]
+    hand: Callable[..., HandGradient] | None = None
+
+    def eager(self, backend: str, consts: tuple[torch.Tensor, ...]) -> ActorLoss | HandActorLoss:
+        """The loss with ``consts`` bound, in the form the eager ``backend`` runs."""
+        if backend == "hand" and self.hand is not None:
+            hand = self.hand
+            return HandActorLoss(lambda mb, pe: hand(mb, pe, *consts))
+        reference = self.reference
+        return lambda mb, pe: reference(mb, pe, *consts)
 
 
 def clipped_reward_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
@@ -304,6 +342,8 @@ class OnPolicyCore:
             ("truncated", (n,)),
         )
         self.epoch_episodes: list[Episode] = []
+        self._grad_backend: str | None = None
+        self._compiled: dict[tuple[int, bool], CompiledStep] = {}
         self.epoch = 0
         self.env_steps = 0
         self.behaviour_logp_gap = 0.0
@@ -403,31 +443,58 @@ class OnPolicyCore:
     def policy_loop(
         self,
         batch: Batch,
-        actor_loss: ActorLoss | HandActorLoss,
+        actor_loss: PolicyLoss | ActorLoss | HandActorLoss | None,
         on_pass_end: Callable[[int], None] | None = None,
         train_actor: bool = True,
+        consts: tuple[torch.Tensor, ...] | Callable[[], tuple[torch.Tensor, ...]] = (),
     ) -> dict[str, float]:
         """The PPO loop of §1.4: passes of shuffled minibatches, critics then actor per
         minibatch, KL early stop after each pass. ``on_pass_end(pass_index)`` runs after every
         pass that did not trigger the early stop (ACPO's ``admm_update=per_pass``).
+
+        A :class:`PolicyLoss` runs on the configured ``grad_backend`` with ``consts`` (or,
+        if ``consts`` is callable, what it returns at the start of each pass); a bare loss
+        function or :class:`HandActorLoss` runs eagerly as given.
 
         Actor and critics have disjoint parameters and the actor loss does not depend on the
         critics, so the order of the two steps within a minibatch does not change the result.
         """
         cfg = self.config
         size, bs = batch.size, cfg.batch_size
+        train_actor = train_actor and actor_loss is not None
+        compiled = None
+        if isinstance(actor_loss, PolicyLoss) or actor_loss is None:
+            if self.grad_backend == "compiled":
+                compiled = self._compiled_step(actor_loss, train_actor)
         keys: list[str] = []
         rows: list[torch.Tensor] = []  # per minibatch: the actor loss statistics, stacked
         mse_rows: list[torch.Tensor] = []  # per minibatch: each critic head's MSE
         minibatches, passes, kl, stopped = 0, 0, 0.0, False
         for pass_index in range(cfg.update_iters):
+            pass_consts = tuple(consts() if callable(consts) else consts)
+            step_loss = actor_loss
+            if isinstance(actor_loss, PolicyLoss):
+                step_loss = actor_loss.eager(self.grad_backend, pass_consts)
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             for mb in shuffled.minibatches(bs):
+                minibatches += 1
+                if compiled is not None:
+                    try:
+                        row, keys, mse = compiled(mb, pass_consts)
+                    except CompileUnavailable as error:
+                        LOGGER.warning("torch.compile failed (%s); using grad_backend=hand", error)
+                        self._grad_backend, compiled = "hand", None
+                        if isinstance(actor_loss, PolicyLoss):
+                            step_loss = actor_loss.eager("hand", pass_consts)
+                    else:
+                        mse_rows.append(mse)
+                        if row is not None:
+                            rows.append(row)
+                        continue
                 mse_rows.append(self._critic_step(mb))
                 if train_actor:
-                    row, keys = self._actor_step(mb, actor_loss)
+                    row, keys = self._actor_step(mb, step_loss)
                     rows.append(row)
-                minibatches += 1
             passes = pass_index + 1
             if train_actor:
                 kl = self.kl_old_new(batch)
@@ -452,6 +519,24 @@ class OnPolicyCore:
             }
         )
         return stats
+
+    @property
+    def grad_backend(self) -> str:
+        """The backend the minibatch steps run on (``auto`` resolved; ``hand`` after a
+        failed compilation)."""
+        if self._grad_backend is None:
+            self._grad_backend = resolve_backend(self.config.grad_backend)
+        return self._grad_backend
+
+    def _compiled_step(self, loss: PolicyLoss | None, train_actor: bool) -> CompiledStep:
+        """The compiled step for ``loss`` (built once per loss object). If the machine cannot
+        compile (its first call raises :class:`CompileUnavailable`), the loop falls back to
+        ``hand`` for good, with a warning (results then differ from a compiled run's to float
+        rounding)."""
+        key = (id(loss), train_actor)
+        if key not in self._compiled:
+            self._compiled[key] = CompiledStep(self, loss, train_actor)
+        return self._compiled[key]
 
     def _critic_step(self, mb: Batch) -> torch.Tensor:
         """One Adam step of every trained critic head on ``mb``; returns each head's MSE."""

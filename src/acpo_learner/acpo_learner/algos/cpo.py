@@ -174,10 +174,6 @@ def plain_surrogates(
     return (pe.ratio * batch.adv_r).mean(), cost_scale * (pe.ratio * batch.adv_c[:, 0]).mean()
 
 
-def _critics_only(mb: Batch, pe: PolicyEval) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    raise RuntimeError("CPO trains its actor by the line search, not by the PPO loop")
-
-
 class CPO(Algorithm):
     """CPO with a single constraint (§7)."""
 
@@ -269,7 +265,7 @@ class CPO(Algorithm):
         batch, stats = core.prepare_batch()
         actor_stats = self._update_actor(batch, c)
         # Critic regression with the shared loop (§1.4), actor untouched.
-        stats.update(core.policy_loop(batch, _critics_only, train_actor=False))
+        stats.update(core.policy_loop(batch, None, train_actor=False))
         stats.update(actor_stats)
         stats["cpo/jc_valid"] = float(ctx.jc_valid)
         stats.update(core.finish_epoch(ctx))

@@ -21,7 +21,7 @@ import torch
 
 from acpo_learner.algos.base import Algorithm, OnPolicyConfig, suffix
 from acpo_learner.algos.lagrange import PIDLagrange
-from acpo_learner.algos.ppo_lag import clipped_advantage_hand_loss, with_combined_advantage
+from acpo_learner.algos.ppo_lag import combined_advantage_policy_loss, with_combined_advantage
 from acpo_learner.config import option
 
 
@@ -68,9 +68,10 @@ class CPPOPID(Algorithm):
             diff_norm=config.diff_norm,
             penalty_max=config.penalty_max,
         )
+        self.loss = combined_advantage_policy_loss(config.clip)  # = lagrangian_actor_loss
 
     def _update(self) -> dict[str, float]:
-        cfg, core = self.config, self.core
+        core = self.core
         # §4: rollout done; Ĵ_c from the window; PID steps 1–4 (skipped without an episode).
         ctx = core.context()
         if ctx.jc_valid:
@@ -78,8 +79,7 @@ class CPPOPID(Algorithm):
         lam = self.pid.value
         lam_t = torch.as_tensor(lam, dtype=torch.float32)
         batch, stats = core.prepare_batch()
-        loss = clipped_advantage_hand_loss(cfg.clip)  # = lagrangian_actor_loss
-        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
+        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), self.loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         error = ctx.jc - ctx.limits
         k = core.num_costs

@@ -37,6 +37,7 @@ from acpo_learner.algos.base import (
     HandGradient,
     OnPolicyConfig,
     PolicyEval,
+    PolicyLoss,
 )
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
 from acpo_learner.config import option
@@ -137,6 +138,16 @@ def focops_hand_loss(eta: float, inv_var_old: torch.Tensor) -> HandActorLoss:
     return HandActorLoss(loss)
 
 
+def focops_policy_loss(eta: float) -> PolicyLoss:
+    """Loss_FOCOPS for minibatches whose reward-advantage slot holds Â^F / λ_T, and its hand
+    form (1/σ_old² is recomputed per minibatch from ``mb.log_std_old``: same numbers)."""
+
+    def hand(mb: Batch, pe: PolicyEval) -> HandGradient:
+        return focops_hand_loss(eta, torch.exp(-2.0 * mb.log_std_old)).fn(mb, pe)
+
+    return PolicyLoss(lambda mb, pe: focops_scaled_loss(mb, pe, mb.adv_r, eta), hand)
+
+
 def focops_stats(kl_new_old: torch.Tensor, keep: torch.Tensor) -> dict[str, torch.Tensor]:
     return {
         "focops/masked_fraction": 1.0 - keep.mean(),
@@ -156,6 +167,7 @@ class FOCOPS(Algorithm):
         self.multiplier = Lagrange(
             1, config.nu_init, config.nu_lr, config.focops_nu_optimizer, upper=config.nu_max
         )
+        self.loss = focops_policy_loss(config.focops_eta)
 
     def _update(self) -> dict[str, float]:
         cfg, core = self.config, self.core
@@ -170,8 +182,7 @@ class FOCOPS(Algorithm):
         # ν is fixed during the loop: Â^F / λ_T is formed once and rides in the minibatches'
         # reward-advantage slot (the same numbers focops_actor_loss forms per minibatch).
         scaled = focops_advantage(batch, nu_t, cfg.focops_adv_norm) / cfg.focops_lam
-        loss = focops_hand_loss(cfg.focops_eta, torch.exp(-2.0 * batch.log_std_old))
-        stats.update(core.policy_loop(batch._replace(adv_r=scaled), loss))
+        stats.update(core.policy_loop(batch._replace(adv_r=scaled), self.loss))
         stats["focops/nu"] = float(nu[0])
         stats["focops/nu_skipped"] = float(not ctx.jc_valid)
         stats.update(core.finish_epoch(ctx))

@@ -17,6 +17,7 @@ limit), as ACPO does.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,10 +25,10 @@ import torch
 from acpo_learner.algos.base import (
     Algorithm,
     Batch,
-    HandActorLoss,
     HandGradient,
     OnPolicyConfig,
     PolicyEval,
+    PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_and_slope,
     cost_surrogate_and_slope,
@@ -105,18 +106,22 @@ class P3O(Algorithm):
     name = "p3o"
     config_class = P3OConfig
 
+    def __init__(self, config: P3OConfig, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, *args, **kwargs)
+        self.loss = PolicyLoss(  # consts: the offset Ĵ_c − b (K,)
+            lambda mb, pe, offset: p3o_actor_loss(mb, pe, config, offset),
+            lambda mb, pe, offset: p3o_loss_and_gradient(mb, pe, config, offset),
+        )
+
     def _update(self) -> dict[str, float]:
-        cfg, core = self.config, self.core
+        core = self.core
         # §5: rollout done; Ĵ_c from the window; PPO loop with Loss_P3O.
         ctx = core.context()
         offset = (ctx.jc - ctx.limits) if ctx.jc_valid else np.zeros_like(ctx.jc)
         offset_t = torch.as_tensor(offset, dtype=torch.float32)
         batch, stats = core.prepare_batch()
 
-        def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
-            return p3o_loss_and_gradient(mb, pe, cfg, offset_t)
-
-        stats.update(core.policy_loop(batch, HandActorLoss(loss)))
+        stats.update(core.policy_loop(batch, self.loss, consts=(offset_t,)))
         stats["p3o/offset_unknown"] = float(not ctx.jc_valid)
         stats.update(core.finish_epoch(ctx))
         return stats

@@ -21,6 +21,7 @@ from acpo_learner.algos.base import (
     HandActorLoss,
     OnPolicyConfig,
     PolicyEval,
+    PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_hand_loss,
 )
@@ -44,6 +45,11 @@ def ppo_hand_loss(clip: float) -> HandActorLoss:
     return clipped_surrogate_hand_loss(clip, "ppo/reward_surrogate")
 
 
+def ppo_policy_loss(clip: float) -> PolicyLoss:
+    """:func:`ppo_actor_loss` and its hand form, for the PPO loop."""
+    return PolicyLoss(lambda mb, pe: ppo_actor_loss(mb, pe, clip), ppo_hand_loss(clip).fn)
+
+
 class PPO(Algorithm):
     """Unconstrained PPO; ``uses_cost = False`` keeps the cost critics untrained."""
 
@@ -51,11 +57,15 @@ class PPO(Algorithm):
     config_class = PPOConfig
     uses_cost = False
 
+    def __init__(self, config: PPOConfig, *args, **kwargs) -> None:
+        super().__init__(config, *args, **kwargs)
+        self.loss = ppo_policy_loss(config.clip)
+
     def _update(self) -> dict[str, float]:
-        cfg, core = self.config, self.core
+        core = self.core
         # §8: rollout done → batch → PPO loop with −S_r → LR step.
         ctx = core.context()
         batch, stats = core.prepare_batch()
-        stats.update(core.policy_loop(batch, ppo_hand_loss(cfg.clip)))
+        stats.update(core.policy_loop(batch, self.loss))
         stats.update(core.finish_epoch(ctx))
         return stats

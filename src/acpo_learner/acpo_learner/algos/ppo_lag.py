@@ -25,6 +25,7 @@ from acpo_learner.algos.base import (
     HandActorLoss,
     OnPolicyConfig,
     PolicyEval,
+    PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_hand_loss,
     suffix,
@@ -71,6 +72,15 @@ def clipped_advantage_hand_loss(clip: float) -> HandActorLoss:
     return clipped_surrogate_hand_loss(clip, "lagrange/surrogate")
 
 
+def combined_advantage_policy_loss(clip: float) -> PolicyLoss:
+    """:func:`clipped_advantage_loss` on ``mb.adv_r`` (holding Â^L, see
+    :func:`with_combined_advantage`) and its hand form: PPO-Lag's and CPPOPID's loop loss."""
+    return PolicyLoss(
+        lambda mb, pe: clipped_advantage_loss(pe, mb.adv_r, clip),
+        clipped_advantage_hand_loss(clip).fn,
+    )
+
+
 def with_combined_advantage(batch: Batch, lam: torch.Tensor) -> Batch:
     """The epoch's batch with Â^L in the reward-advantage slot, computed once: λ is fixed
     during the policy loop (OmniSafe also forms it before splitting into minibatches), so the
@@ -89,9 +99,10 @@ class PPOLag(Algorithm):
         self.multiplier = Lagrange(
             self.core.num_costs, config.lambda_init, config.lambda_lr, config.lambda_optimizer
         )
+        self.loss = combined_advantage_policy_loss(config.clip)  # = lagrangian_actor_loss
 
     def _update(self) -> dict[str, float]:
-        cfg, core = self.config, self.core
+        core = self.core
         # §3: rollout done; Ĵ_c from the window; λ step (skipped without a finished episode).
         ctx = core.context()
         if ctx.jc_valid:
@@ -99,8 +110,7 @@ class PPOLag(Algorithm):
         lam = self.multiplier.value
         lam_t = torch.as_tensor(lam, dtype=torch.float32)
         batch, stats = core.prepare_batch()
-        loss = clipped_advantage_hand_loss(cfg.clip)  # = lagrangian_actor_loss
-        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), loss))
+        stats.update(core.policy_loop(with_combined_advantage(batch, lam_t), self.loss))
         stats["lagrange/skipped"] = float(not ctx.jc_valid)
         for i in range(core.num_costs):
             stats[f"lagrange/lambda{suffix(i, core.num_costs)}"] = float(lam[i])

@@ -1,0 +1,224 @@
+"""The minibatch step as one compiled program (``grad_backend = 'compiled'``).
+
+One step of the PPO loop (algorithms.md §1.4) on a minibatch: both critics' MSE + L2 and
+the actor's loss, their gradients by autograd (``torch.func.grad``), per-head and joint
+gradient-norm clipping and Adam, traced once and compiled by ``torch.compile`` (inductor,
+C++ wrapper) into a single program. The loss is the algorithm's differentiable reference form
+(the same function the ``autograd`` backend differentiates); nothing here is hand-derived
+calculus. For the 64-64 networks of the spec every operator is small, and an eager step spends
+most of its time in Python and operator dispatch between ~100 tiny kernels; the compiled step
+runs the same arithmetic as ~25 fused kernels and matrix products (``bench/RESULTS.md``).
+
+Numerically the result equals the eager backends' to float rounding (the fused kernels sum in
+another order); ``tests/learner/test_grad_backends.py`` compares whole updates.
+
+The program is specialised on the minibatch shape (the last minibatch of a pass may be
+smaller, giving a second program) and on the static configuration; per-epoch values (ACPO's
+shift, a multiplier) are tensor inputs, so an epoch never recompiles.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import torch
+
+from acpo_learner.core.networks import gaussian_entropy, gaussian_log_prob
+
+if TYPE_CHECKING:
+    from acpo_learner.algos.base import Batch, OnPolicyCore, PolicyLoss
+
+LOGGER = logging.getLogger("acpo_learner")
+
+BACKENDS = ("auto", "compiled", "hand", "autograd")
+#: Overrides what ``grad_backend = 'auto'`` resolves to (the test suite sets ``hand``: it
+#: builds hundreds of short-lived learners, each of which would otherwise compile).
+BACKEND_ENV = "ACPO_GRAD_BACKEND"
+
+
+def resolve_backend(name: str) -> str:
+    """``auto`` -> ``$ACPO_GRAD_BACKEND`` if set, else ``compiled``; others unchanged."""
+    if name != "auto":
+        return name
+    chosen = os.environ.get(BACKEND_ENV, "compiled") or "compiled"
+    if chosen not in BACKENDS[1:]:
+        raise ValueError(f"{BACKEND_ENV}={chosen!r} is not one of {BACKENDS[1:]}")
+    return chosen
+
+
+def _views(flat: torch.Tensor, shapes: Sequence[torch.Size], heads: int) -> list[torch.Tensor]:
+    """The parameters packed by ``optim.flatten_parameters(params, heads)`` as views of
+    ``flat`` (head-major when ``heads > 1``)."""
+    out, offset = [], 0
+    if heads == 1:
+        for shape in shapes:
+            n = math.prod(shape)
+            out.append(flat[offset : offset + n].view(shape))
+            offset += n
+        return out
+    table = flat.view(heads, -1)
+    for shape in shapes:
+        n = math.prod(shape) // heads
+        out.append(table[:, offset : offset + n].reshape(shape))
+        offset += n
+    return out
+
+
+def _positions(params) -> dict[int, int]:
+    return {id(p): i for i, p in enumerate(params)}
+
+
+def _mlp(weights, biases, x: torch.Tensor) -> torch.Tensor:
+    linear = torch.baddbmm if x.dim() == 3 else torch.addmm
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        x = linear(b, x, w)
+        if i < last:
+            x = torch.tanh(x)
+    return x
+
+
+def _adam(
+    param: torch.Tensor,
+    grad: torch.Tensor,
+    exp_avg: torch.Tensor,
+    exp_avg_sq: torch.Tensor,
+    hyper: torch.Tensor,
+    betas: tuple[float, float],
+    eps: float,
+) -> None:
+    """``torch._fused_adam_``'s arithmetic; ``hyper = (lr / bc1, sqrt(bc2))`` of this step."""
+    beta1, beta2 = betas
+    exp_avg.mul_(beta1).add_(grad, alpha=1.0 - beta1)
+    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+    denom = (exp_avg_sq.sqrt() / hyper[1]).add_(eps)
+    param.sub_(hyper[0] * exp_avg / denom)
+
+
+class CompileUnavailable(RuntimeError):
+    """torch.compile failed on this machine (no C++ toolchain, an unsupported operator)."""
+
+
+class CompiledStep:
+    """The compiled minibatch step of one learner core for one :class:`PolicyLoss`."""
+
+    def __init__(self, core: OnPolicyCore, loss: PolicyLoss | None, train_actor: bool) -> None:
+        from acpo_learner.algos.base import PolicyEval
+
+        cfg = core.config
+        self.core = core
+        actor_shapes = [p.shape for p in core.actor.parameters()]
+        critic_shapes = [p.shape for p in core.critics.parameters()]
+        heads = 1 + core.num_costs
+        # Where each layer's tensors sit in the flat buffers (parameters() order).
+        a_pos = _positions(core.actor.parameters())
+        a_w = [a_pos[id(p)] for p in core.actor.mean_net.weights]
+        a_b = [a_pos[id(p)] for p in core.actor.mean_net.biases]
+        a_ls = a_pos[id(core.actor.log_std)]
+        c_pos = _positions(core.critics.parameters())
+        c_w = [c_pos[id(p)] for p in core.critics.weights]
+        c_b = [c_pos[id(p)] for p in core.critics.biases]
+        mask = core.critic_mask.clone()
+        max_norm, l2, entropy_coef = cfg.max_grad_norm, cfg.critic_l2, cfg.entropy_coef
+        a_opt, c_opt = core.actor_optimizer, core.critic_optimizer
+        a_betas, a_eps, c_betas, c_eps = a_opt.betas, a_opt.eps, c_opt.betas, c_opt.eps
+        reference = loss.reference if loss is not None else None
+
+        def step(
+            actor_flat: torch.Tensor,
+            critic_flat: torch.Tensor,
+            a_m: torch.Tensor,
+            a_v: torch.Tensor,
+            c_m: torch.Tensor,
+            c_v: torch.Tensor,
+            a_hyper: torch.Tensor,
+            c_hyper: torch.Tensor,
+            mb: Batch,
+            consts: tuple[torch.Tensor, ...],
+        ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+            # Critics: Σ_heads trained MSE (each head's parameters see only its own term),
+            # + critic_l2 Σ param² per trained head; per-head clipping; Adam.
+            def critic_objective(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                params = _views(flat, critic_shapes, heads)
+                x = mb.obs.unsqueeze(0).expand(heads, *mb.obs.shape)
+                weights, biases = [params[i] for i in c_w], [params[i] for i in c_b]
+                values = _mlp(weights, biases, x).squeeze(-1)
+                err = values - mb.target_v.T
+                mse = (err * err).mean(1)
+                return (mse * mask).sum(), mse.detach()
+
+            c_grad, mse = torch.func.grad(critic_objective, has_aux=True)(critic_flat)
+            c_table = c_grad.view(heads, -1) + (2.0 * l2) * critic_flat.view(heads, -1) * (
+                mask.unsqueeze(1)
+            )
+            norms = torch.linalg.vector_norm(c_table, dim=1, keepdim=True)
+            c_table = c_table * torch.clamp(max_norm / (norms + 1e-6), max=1.0)
+            _adam(critic_flat, c_table.view(-1), c_m, c_v, c_hyper, c_betas, c_eps)
+            if reference is None:
+                return {}, mse
+
+            # Actor: the algorithm's reference loss through autograd; joint clipping; Adam.
+            def actor_objective(
+                flat: torch.Tensor,
+            ) -> tuple[torch.Tensor, tuple[torch.Tensor, dict[str, torch.Tensor]]]:
+                params = _views(flat, actor_shapes, 1)
+                mean = _mlp([params[i] for i in a_w], [params[i] for i in a_b], mb.obs)
+                log_std = params[a_ls]
+                logp = gaussian_log_prob(mb.act, mean, log_std)
+                ratio = torch.exp(logp - mb.logp_old)
+                value, stats = reference(mb, PolicyEval(logp, ratio, mean, log_std), *consts)
+                if entropy_coef:
+                    value = value - entropy_coef * gaussian_entropy(log_std)
+                return value, (value.detach(), stats)
+
+            a_grad, (value, stats) = torch.func.grad(actor_objective, has_aux=True)(actor_flat)
+            total = torch.linalg.vector_norm(a_grad)
+            a_grad = a_grad * torch.clamp(max_norm / (total + 1e-6), max=1.0)
+            _adam(actor_flat, a_grad, a_m, a_v, a_hyper, a_betas, a_eps)
+            return {**stats, "loss/policy": value}, mse
+
+        self._step: Callable = torch.compile(
+            step, fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
+        )
+        self.train_actor = train_actor and reference is not None
+        self.verified = False  # set after the first call compiled and ran
+
+    @staticmethod
+    def _hyper(optimizer) -> torch.Tensor:
+        """Advance an :class:`~acpo_learner.core.optim.Adam`'s step count; its step's
+        ``(lr / bc1, sqrt(bc2))`` for :func:`_adam`."""
+        optimizer.step_count += 1
+        beta1, beta2 = optimizer.betas
+        bc1 = 1.0 - beta1**optimizer.step_count
+        bc2 = 1.0 - beta2**optimizer.step_count
+        return torch.tensor([optimizer.lr / bc1, math.sqrt(bc2)])
+
+    def __call__(
+        self, mb: Batch, consts: tuple[torch.Tensor, ...]
+    ) -> tuple[torch.Tensor | None, list[str], torch.Tensor]:
+        """One step; returns the actor statistics stacked (None without an actor step), their
+        names, and each critic head's MSE."""
+        core = self.core
+        a_opt, c_opt = core.actor_optimizer, core.critic_optimizer
+        c_hyper = self._hyper(c_opt)
+        a_hyper = self._hyper(a_opt) if self.train_actor else torch.zeros(2)
+        args = (core.actor_flat, core.critic_flat, a_opt.exp_avg[0], a_opt.exp_avg_sq[0])
+        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], a_hyper, c_hyper, mb, tuple(consts))
+        if self.verified:
+            stats, mse = self._step(*args)
+        else:
+            try:  # compilation happens here, before any state is touched
+                stats, mse = self._step(*args)
+            except Exception as error:
+                c_opt.step_count -= 1
+                if self.train_actor:
+                    a_opt.step_count -= 1
+                raise CompileUnavailable(str(error).splitlines()[0][:200]) from error
+            self.verified = True
+        if not self.train_actor:
+            return None, [], mse
+        return torch.stack(list(stats.values())), list(stats), mse

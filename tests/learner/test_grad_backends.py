@@ -1,0 +1,135 @@
+"""The three ``grad_backend``s give the same whole update, for every algorithm.
+
+``hand`` (closed-form gradients, eager), ``autograd`` (the reference losses through autograd,
+eager) and ``compiled`` (the whole minibatch step through ``torch.compile``) each train the
+same learner from the same seed for two epochs on the same data; every parameter, optimizer
+moment, the algorithm's own state (multipliers, slack) and every statistic must agree to float
+rounding. The compiled backend compiles once per algorithm here (a few seconds each).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.algos.compiled import BACKEND_ENV, resolve_backend
+from acpo_learner.core.buffer import Transition
+from safe_sim_bridge.vector import VectorEnv
+
+TASK, NUM_ENVS = "SafetyToyBudget-v0", 2
+
+
+def _train(name: str, backend: str, epochs: int = 2, **overrides):
+    """Two epochs of ``name`` on the toy task; the algorithm and each epoch's statistics."""
+    env = VectorEnv(TASK, NUM_ENVS, seed=3)
+    cls = get_algorithm(name)
+    config = cls.config_class(
+        steps_per_epoch=256,  # 4 full minibatches of 64: one compiled program
+        total_steps=256 * epochs,
+        update_iters=2,
+        grad_backend=backend,
+        cost_limit=(1.0,),  # the constraint binds from the first epoch
+        **overrides,
+    )
+    algo = cls(config, env.obs_dim, env.act_dim, NUM_ENVS, env.num_costs, seed=5)
+    records = []
+    for _ in range(epochs):
+        obs = env.reset_epoch(algo.epoch)
+        while not algo.epoch_ready:
+            action, logp = algo.act(obs)
+            out = env.step(action)
+            algo.record(
+                Transition(
+                    obs, action, logp, out.reward, out.cost, out.terminated, out.truncated,
+                    out.next_obs,
+                )
+            )  # fmt: skip
+            obs = out.obs
+        stats = algo.update()
+        records.append({k: v for k, v in stats.items() if not k.startswith("time/")})
+    env.close()
+    return algo, records
+
+
+def _flat_state(algo) -> dict[str, np.ndarray]:
+    """Every tensor of the learner (networks, optimizer moments) and its algorithm state."""
+    core = algo.core
+    out = {"actor": core.actor_flat.numpy().copy(), "critics": core.critic_flat.numpy().copy()}
+    for name, opt in (("actor_opt", core.actor_optimizer), ("critic_opt", core.critic_optimizer)):
+        out[f"{name}/m"] = opt.exp_avg[0].numpy().copy()
+        out[f"{name}/v"] = opt.exp_avg_sq[0].numpy().copy()
+        out[f"{name}/step"] = np.array([opt.step_count])
+    for key, value in _leaves(algo.algorithm_state(), "algo"):
+        out[key] = np.asarray(value, dtype=np.float64)
+    return out
+
+
+def _leaves(tree, prefix):
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from _leaves(v, f"{prefix}/{k}")
+    elif isinstance(tree, bool | int | float | list | tuple | np.ndarray):
+        yield prefix, tree
+
+
+def _assert_same_run(a, b, rtol: float, atol: float) -> None:
+    (algo_a, rec_a), (algo_b, rec_b) = a, b
+    state_a, state_b = _flat_state(algo_a), _flat_state(algo_b)
+    assert state_a.keys() == state_b.keys()
+    for key in state_a:
+        np.testing.assert_allclose(state_b[key], state_a[key], rtol=rtol, atol=atol, err_msg=key)
+    for epoch, (ra, rb) in enumerate(zip(rec_a, rec_b, strict=True)):
+        assert ra.keys() == rb.keys(), f"epoch {epoch}: different statistics"
+        for key in ra:
+            np.testing.assert_allclose(
+                rb[key], ra[key], rtol=rtol, atol=atol, err_msg=f"epoch {epoch} {key}"
+            )
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_autograd_backend_gives_the_hand_update(name):
+    _assert_same_run(_train(name, "hand"), _train(name, "autograd"), rtol=2e-4, atol=2e-5)
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_compiled_backend_gives_the_hand_update(name):
+    _assert_same_run(_train(name, "hand"), _train(name, "compiled"), rtol=2e-4, atol=2e-5)
+
+
+def test_compiled_acpo_exact_slack_and_entropy_bonus():
+    """Options that change the loss's shape: the exact-slack ACPO term and the entropy bonus."""
+    overrides = {"policy_slack": "exact", "entropy_coef": 0.01, "xi_lr": 1.0}
+    hand = _train("acpo", "hand", **overrides)
+    _assert_same_run(hand, _train("acpo", "compiled", **overrides), rtol=2e-4, atol=2e-5)
+
+
+def test_a_failed_compilation_falls_back_to_the_hand_backend(monkeypatch, caplog):
+    """No C++ toolchain (or any compiler error): one warning, then exactly the hand run."""
+
+    def broken_compile(fn, **kwargs):
+        def run(*args):
+            raise RuntimeError("no compiler here")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    with caplog.at_level(logging.WARNING, logger="acpo_learner"):
+        fallback = _train("ppo_lag", "compiled")
+    assert "using grad_backend=hand" in caplog.text
+    assert fallback[0].core.grad_backend == "hand"
+    _assert_same_run(_train("ppo_lag", "hand"), fallback, rtol=0.0, atol=0.0)
+
+
+def test_auto_resolves_from_the_environment(monkeypatch):
+    monkeypatch.setenv(BACKEND_ENV, "autograd")
+    assert resolve_backend("auto") == "autograd"
+    assert resolve_backend("hand") == "hand"
+    monkeypatch.delenv(BACKEND_ENV)
+    assert resolve_backend("auto") == "compiled"
+    monkeypatch.setenv(BACKEND_ENV, "fastest")
+    with pytest.raises(ValueError, match=BACKEND_ENV):
+        resolve_backend("auto")
