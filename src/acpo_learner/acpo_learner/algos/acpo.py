@@ -71,6 +71,13 @@ class ACPOConfig(OnPolicyConfig):
         "(minimised jointly in closed form: w = clip(lambda + rho L_c, 0, sigma))",
         choices=("fixed", "exact"),
     )
+    cost_margin: float = option(
+        0.0,
+        "safety margin as a fraction of the cost limit: the slack's lower bound is "
+        "margin * b, so the constraint the controller holds is J_c <= (1 - margin) b",
+        low=0.0,
+        high=1.0,
+    )
     admm_update: str = option(
         "per_epoch",
         "ADMM step once per epoch or after every pass",
@@ -267,7 +274,9 @@ class ACPO(Algorithm):
         # §2.4: rollout done; Ĵ_c from the window; σ_k from the schedule.
         ctx: EpochContext = core.context()
         sigma = sigma_at(cfg, core.epoch)
-        offset = (ctx.jc - ctx.limits) if ctx.jc_valid else np.zeros_like(ctx.jc)
+        # ξ ≥ margin·b (strict feasibility with that margin) is the limit tightened by it.
+        target = ctx.limits * (1.0 - cfg.cost_margin)
+        offset = (ctx.jc - target) if ctx.jc_valid else np.zeros_like(ctx.jc)
         batch, stats = core.prepare_batch()
         s_c_before = self._cost_surrogate(batch)
         last_info: dict[str, np.ndarray] = {}
@@ -314,7 +323,7 @@ class ACPO(Algorithm):
             stats[f"acpo/L_hat{s}"] = float(residual[i])
             stats[f"acpo/residual{s}"] = float(residual[i] + self.admm.xi[i])
             stats[f"acpo/w{s}"] = float(w[i])
-            stats[f"acpo/cost_target{s}"] = float(ctx.limits[i] - self.admm.xi[i])
+            stats[f"acpo/cost_target{s}"] = float(target[i] - self.admm.xi[i])
             stats[f"acpo/S_c_before{s}"] = float(s_c_before[i])
             stats[f"acpo/S_c_after{s}"] = float(s_c_after[i])
         stats.update(core.finish_epoch(ctx))
