@@ -85,3 +85,15 @@ def test_node_status_round_trip_with_ros_levels():
     msg.status[0].level = b"\x07"
     with pytest.raises(MessageError, match="level"):
         codec.decode_status(msg)
+
+
+def test_the_same_policy_is_the_same_payload_whatever_the_metadata_order():
+    """safetensors writes metadata in hash-map order; a resumed learner must announce the
+    very payload (sha256) of the run it continues, so the codec sorts it."""
+    tensors = {"b": np.ones(2, np.float32), "a": np.arange(4, dtype=np.float32)}
+    keys = [f"k{i}" for i in range(12)]
+    forward = {k: f"v{k}" for k in keys}
+    backward = {k: f"v{k}" for k in reversed(keys)}
+    one, two = (codec.encode_policy(tensors, 3, m) for m in (forward, backward))
+    assert bytes(one.data) == bytes(two.data)
+    assert codec.decode_policy(two).metadata == forward

@@ -765,12 +765,30 @@ def encode_policy(
         {k: np.ascontiguousarray(v).reshape(v.shape) for k, v in arrays.items()},
         metadata=metadata or None,  # safetensors 0.8 writes invalid JSON for ({}, metadata={})
     )
-    digest = hashlib.sha256(payload).hexdigest()
+    digest = hashlib.sha256(_sorted_metadata(payload)).hexdigest()
     msg = UInt8MultiArray()
     label = _policy_label(version, digest, learner, announce)
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(payload), stride=len(payload))]
-    msg.data = payload
+    msg.data = _sorted_metadata(payload)
     return msg
+
+
+def _sorted_metadata(payload: bytes) -> bytes:
+    """The payload with its ``__metadata__`` entries in sorted order: safetensors writes them
+    in hash-map order, which differs between processes, and a resumed learner must announce
+    the very payload (and sha256) of the run it continues (docs/protocol.md). The header keeps
+    its length (same entries, same compact JSON), so the data offsets stay valid."""
+    size = int.from_bytes(payload[:8], "little")
+    raw = payload[8 : 8 + size]
+    header = json.loads(raw)
+    if "__metadata__" not in header:
+        return payload
+    header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (size - len(text))  # safetensors pads its header with spaces
+    if len(text) != size or json.loads(text) != json.loads(raw):
+        return payload  # a header this function does not reproduce: leave it as written
+    return payload[:8] + text + payload[8 + size :]
 
 
 def reannounce_policy(msg: Any, announce: int):
