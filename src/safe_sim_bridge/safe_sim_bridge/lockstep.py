@@ -512,6 +512,7 @@ class _Stream:
     held: HeldPolicy
     next_step: int = 0
     last_seq: int = -1
+    last_crc: int = -1
     last_reply: Any = None
 
 
@@ -523,7 +524,8 @@ class ExecutorCore:
     attempt's sampling stream starts at its step 0 (``reseed(stream_seed(seed, version))``,
     as the offline runner does); each observation is answered once, and a re-sent one gets the
     same answer again (no new draw). An observation of an attempt this executor did not start
-    (it restarted, or missed step 0) gets a ``resync``: the sim restarts the epoch.
+    (it restarted, or missed step 0), or a second one under an answered ``seq`` with other data,
+    gets a ``resync``: the sim restarts the epoch from its boundary.
     """
 
     def __init__(
@@ -569,6 +571,8 @@ class ExecutorCore:
         s = self.stream
         if s is not None and s.attempt == h.attempt and s.held is held:
             if h.seq == s.last_seq:
+                if h.crc != s.last_crc:  # two observations claim this seq: one is forged
+                    return Answer("resync", held, reason="obs_conflict")
                 return Answer("resend", held, s.last_reply)
             if h.step < s.next_step:
                 return Answer("drop", reason="obs_stale")
@@ -587,7 +591,7 @@ class ExecutorCore:
         """Remember the action message sent for ``h`` (re-sent if the sim asks again)."""
         s = self.stream
         if s is not None and s.attempt == h.attempt:
-            s.next_step, s.last_seq, s.last_reply = h.step + 1, h.seq, reply
+            s.next_step, s.last_seq, s.last_crc, s.last_reply = h.step + 1, h.seq, h.crc, reply
 
 
 # ------------------------------------------------------------------ the learner

@@ -98,6 +98,7 @@ class PolicyExecutor(Node):
             "obs_over_budget": 0,
             "obs_gap": 0,
             "obs_unknown_attempt": 0,
+            "obs_conflict": 0,
             "actions_published": 0,
             "actions_resent": 0,
             "resyncs_sent": 0,
@@ -233,10 +234,13 @@ class PolicyExecutor(Node):
         elif answer.kind == "resync":
             self.counters[answer.reason] += 1
             self.counters["resyncs_sent"] += 1
+            why = {
+                "obs_conflict": f"a second observation claims seq {header.seq} (forged?)",
+                "obs_gap": f"the sim skipped to step {header.step}",
+            }.get(answer.reason, f"this executor did not start attempt {header.attempt:x}")
             self.get_logger().info(
-                f"observation of epoch {header.policy} step {header.step} belongs to attempt "
-                f"{header.attempt:x}, which this executor did not start: asking the sim to "
-                "restart the epoch from its boundary",
+                f"observation of epoch {header.policy} step {header.step}: {why}; asking the "
+                "sim to restart the epoch from its boundary",
                 throttle_duration_sec=2.0,
             )
             ids = {"learner": header.learner, "sha": header.sha, "attempt": header.attempt}
