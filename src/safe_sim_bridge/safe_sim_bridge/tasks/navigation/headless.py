@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import sys
 
-#: Software backend used when no display exists (``docs/tasks.md`` is silent; our choice).
+#: Software backend used when no display exists (our choice; ``docs/tasks.md`` §2.1).
 HEADLESS_BACKEND = "osmesa"
 
 
