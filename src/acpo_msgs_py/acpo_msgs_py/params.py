@@ -1,4 +1,4 @@
-"""Config dataclasses mirrored 1:1 as ROS parameters (``docs/style.md`` rule 5).
+"""Config dataclasses mirrored 1:1 as ROS parameters (``docs/architecture.md`` §4).
 
 A field's metadata (``help``, ``low``, ``high``, ``choices``, as written by the projects'
 ``option()`` helpers) becomes its ``ParameterDescriptor``: the description, an integer or
