@@ -408,7 +408,7 @@ def test_resume_may_change_where_and_how_often_it_writes_and_the_budget(tmp_path
         keep_checkpoints=5,
         tensorboard=True,
         progress=False,
-        algo_kw={"total_steps": 200 * 3, "torch_threads": 2},
+        algo_kw={"total_steps": 200 * 3, "torch_threads": 2, "grad_backend": "hand"},
     )
     with caplog.at_level(logging.WARNING):
         records = train(resumed, longer)

@@ -55,8 +55,10 @@ CHECKPOINT_NAME = re.compile(r"epoch_(\d{6,})")
 #: What a run directory holds of its own (``overwrite`` deletes these and nothing else).
 RUN_FILES = ("run.json", "metrics.jsonl", "tb", "checkpoints")
 #: Fields that may differ between a run and its resumption (the rest must not): where and how
-#: often to write, and how much to show. ``total_steps`` may grow (or shrink) the budget; the
-#: actor LR decay then follows the new budget from the resumed epoch on.
+#: often to write, how much to show, and how the same math is computed (threads, gradient
+#: backend: equal up to float rounding). ``total_steps`` may grow (or shrink) the budget, as
+#: bench/learning.py does; the actor LR decay then follows the new budget from the resumed
+#: epoch on.
 RESUME_MAY_CHANGE = (
     "run_dir",
     "resume",
@@ -67,6 +69,7 @@ RESUME_MAY_CHANGE = (
     "tensorboard",
     "total_steps",
     "torch_threads",
+    "grad_backend",
 )
 
 LOGGER = logging.getLogger(__name__)
