@@ -206,3 +206,21 @@ def test_fixed_slack_term_is_the_admm_square():
     value, w = proximal_term(u, 0.1, 5.0, exact=False)
     torch.testing.assert_close(value, 0.05 * u * u)
     torch.testing.assert_close(w, 0.1 * u)
+
+
+def test_presets_are_the_published_variants():
+    from acpo_learner.algos.acpo import PRESETS, preset_config
+
+    code = preset_config("acpo-code")
+    assert (code.rho, code.xi_lr, code.lambda_lr, code.sigma_max) == (0.01, 0.1, 0.0002, 5.0)
+    assert code.sigma_schedule == "constant" and code.xi_init == "neg_residual"
+    assert code.policy_slack == "fixed" and code.admm_update == "per_epoch"
+    paper = preset_config("paper", total_steps=123)
+    assert paper.admm_update == "per_pass" and paper.xi_init == "zero"
+    assert paper.surrogate_scale == pytest.approx(1.0 / (1.0 - paper.gamma))
+    assert paper.total_steps == 123  # overrides win
+    assert preset_config("default") == ACPOConfig()
+    for values in PRESETS.values():  # every key is a field (a typo would be ignored otherwise)
+        assert set(values) <= set(ACPOConfig.__dataclass_fields__)
+    with pytest.raises(ValueError, match="unknown ACPO preset"):
+        preset_config("fastest")

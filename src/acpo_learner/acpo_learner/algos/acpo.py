@@ -98,6 +98,58 @@ class ACPOConfig(OnPolicyConfig):
             raise ValueError("rho must be positive (it divides lambda)")
 
 
+#: Named ACPO settings (``acpo-train --preset NAME``; explicit flags override them). The
+#: defaults of :class:`ACPOConfig` are this project's (docs/algorithms.md §2.5); these
+#: reproduce the two published variants (the paper gives no numbers, so both take the ACPO
+#: code's ρ, ϑ, ϱ and σ):
+#:
+#: * ``acpo-code``: the ACPO code (OmniSafe fork): ADMM policy step with the slack held from
+#:   the last ADMM step, ξ₀ = −L̂₀ (the "relaxed start"), σ ≡ 5, one ADMM step per epoch;
+#: * ``paper``: Algorithm 3 as printed: ADMM step after every pass (not after the pass that
+#:   triggers the KL stop), ξ₀ = 0, the 1/(1−γ) surrogate scaling, σ warmed up 1 → 5 over 50
+#:   epochs (App. D).
+PRESETS: dict[str, dict[str, Any]] = {
+    "acpo-code": {
+        "rho": 0.01,
+        "xi_lr": 0.1,
+        "lambda_lr": 0.0002,
+        "lambda_init": 0.001,
+        "sigma_schedule": "constant",
+        "sigma_max": 5.0,
+        "xi_init": "neg_residual",
+        "policy_slack": "fixed",
+        "cost_margin": 0.0,
+        "admm_update": "per_epoch",
+        "surrogate_scale": 1.0,
+        "lambda_projection": "none",
+    },
+    "paper": {
+        "rho": 0.01,
+        "xi_lr": 0.1,
+        "lambda_lr": 0.0002,
+        "lambda_init": 0.001,
+        "sigma_schedule": "linear_warmup",
+        "sigma_init": 1.0,
+        "sigma_max": 5.0,
+        "sigma_warmup_epochs": 50,
+        "xi_init": "zero",
+        "policy_slack": "fixed",
+        "cost_margin": 0.0,
+        "admm_update": "per_pass",
+        "surrogate_scale": 100.0,  # 1/(1 − γ) at γ = 0.99
+        "lambda_projection": "none",
+    },
+}
+
+
+def preset_config(name: str, **overrides: Any) -> ACPOConfig:
+    """:class:`ACPOConfig` of preset ``name`` (``default``: the class defaults), with
+    ``overrides`` on top."""
+    if name != "default" and name not in PRESETS:
+        raise ValueError(f"unknown ACPO preset {name!r}; known: default, {', '.join(PRESETS)}")
+    return ACPOConfig(**{**PRESETS.get(name, {}), **overrides})
+
+
 def xi_star(residual: np.ndarray, lam: np.ndarray, rho: float, sigma: float) -> np.ndarray:
     """Closed-form slack target of paper eq. 96 for constraint values ``residual`` (= L̂).
 
