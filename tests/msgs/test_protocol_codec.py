@@ -49,11 +49,11 @@ def test_resync_round_trip_and_kind_peek():
     msg = codec.encode_resync(7, 2, 1, 30, **IDS)
     assert codec.header_kind(msg) == "resync"
     assert codec.decode_resync(msg) == Header("resync", 7, 2, 1, 30, **IDS)
-    with pytest.raises(MessageError, match="layout.dim"):
+    with pytest.raises(MessageError, match=r"layout\.dim"):
         codec.decode_action(msg)
     action = codec.encode_action(np.zeros((1, 1)), np.zeros(1), 1, 1)
     assert codec.header_kind(action) == "action"
-    with pytest.raises(MessageError, match="layout.dim"):
+    with pytest.raises(MessageError, match=r"layout\.dim"):
         codec.decode_resync(action)
     assert codec.header_kind(object()) == ""
     assert codec.header_kind(codec.encode_policy({"w": np.zeros(1)}, 0, {"a": "b"})) == "policy"

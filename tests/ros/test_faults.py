@@ -25,9 +25,6 @@ TASK = "SafetyHalfCheetahVelocity-v1"
 SHARED = {"task": TASK, "num_envs": 2, "seed": 7, "steps_per_epoch": 1000}
 ALGO = {"total_steps": 4000, "update_iters": 2, "batch_size": 250}
 PEER_TIMEOUT = 2.0  # short, so that a 3 s pause is reported by the watchdogs
-#: The learner's: its third timeout in a row restarts the epoch, a fallback that must not
-#: pre-empt the protocol's own recovery while a restarted node starts up.
-LEARNER_TIMEOUT = 6.0
 WAIT = 240.0  # generous deadlines: the machine may be loaded
 
 
@@ -39,7 +36,7 @@ def graph_params(run_dir) -> dict:
         "learner": {
             **SHARED,
             **ALGO,
-            "peer_timeout": LEARNER_TIMEOUT,
+            **timing,
             "run_dir": run_dir,
             "tensorboard": "false",
             "resume": "false",

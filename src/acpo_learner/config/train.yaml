@@ -16,7 +16,7 @@
     chunk_steps: 250
     autostart: true
     inspection: true
-    resend_period: 1.0
+    resend_period: 0.25
     peer_timeout: 10.0
     status_period: 1.0
 
@@ -74,6 +74,7 @@
     sigma_schedule: linear_warmup
     xi_init: neg_residual
     policy_slack: fixed
+    cost_margin: 0.0
     admm_update: per_epoch
     surrogate_scale: 1.0
     cost_clip: pessimistic_max

@@ -54,7 +54,10 @@ class SimNodeOptions:
     autostart: bool = option(True, "configure and activate at start-up")
     inspection: bool = option(True, "publish per-step sim/reward and sim/cost")
     resend_period: float = option(
-        1.0, "re-send an unanswered observation after this many seconds (0: never)", low=0.0
+        0.25,
+        "re-send an unanswered observation (or, waiting for the next policy, the epoch's last "
+        "chunk) after this many seconds (0: never)",
+        low=0.0,
     )
     peer_timeout: float = option(
         10.0,

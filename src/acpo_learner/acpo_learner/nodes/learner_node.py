@@ -22,9 +22,8 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
   parameter and lifecycle callbacks keep flowing on any executor), then the metrics go out as a
   ``diagnostic_msgs/DiagnosticArray`` on ``learner/metrics``, a checkpoint is written, and the
   next policy version is published. ``done`` completes when ``total_steps`` are trained;
-* its status goes to ``/diagnostics`` every ``status_period``; after ``peer_timeout`` without
-  a chunk it says so (log, WARN) and re-announces the policy, and after three such timeouts in
-  a row it asks for the epoch from its boundary again.
+* its status goes to ``/diagnostics`` every ``status_period``; without a chunk for
+  ``resend_period`` it re-publishes its policy, after ``peer_timeout`` it says so (log, WARN).
 """
 
 from __future__ import annotations
@@ -88,7 +87,7 @@ class LearnerNodeOptions:
     peer_timeout: float = option(
         10.0,
         "report (log, /diagnostics WARN) after waiting this many seconds for transitions "
-        "(0: never); three in a row restart the epoch from its boundary",
+        "(0: never)",
         low=0.0,
     )
     status_period: float = option(
@@ -113,9 +112,6 @@ COUNTERS = (
     "epochs_restarted",
 )
 ACCEPTED = ("chunks_accepted", "chunks_restarted")
-#: Re-announcements after a timeout (no chunk for ``peer_timeout``) before the learner asks
-#: for the epoch from its boundary again (a chunk lost at the end of an epoch shows no gap).
-REMINDERS_BEFORE_RESTART = 3
 
 
 class LearnerNode(LifecycleNode):
@@ -138,7 +134,6 @@ class LearnerNode(LifecycleNode):
         self._policy_msg: Any = None  # the policy announced last (re-announced as it is)
         self._announce = 0
         self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
-        self._reminders = 0
         self._crowd = ""
         self._last_status = 0.0
         self._last_resend = 0.0
@@ -261,7 +256,6 @@ class LearnerNode(LifecycleNode):
             if outcome in ACCEPTED:
                 self.counters["chunks_accepted"] += outcome == "chunks_restarted"
                 self._watch.progress(time.monotonic())
-                self._reminders = 0
             if outcome == "chunks_restarted":
                 self.counters["steps_discarded"] += lost
                 self.get_logger().info(
@@ -354,8 +348,7 @@ class LearnerNode(LifecycleNode):
             sha = codec.sha_key(codec.decode_policy_label(msg).sha256)
             self.assembly.expect(self.node, algo.epoch, sha)
             self._watch.progress(time.monotonic())
-            self._reminders = 0
-        self._epoch_start = time.perf_counter()
+            self._epoch_start = time.perf_counter()
         self._pubs["policy"].publish(msg)
 
     def _reannounce(self, restart: bool, why: str) -> None:
@@ -412,11 +405,10 @@ class LearnerNode(LifecycleNode):
                     self.counters["policy_reannounced"] += 1
                     self._pubs["policy"].publish(self._policy_msg)
                 if self._watch.overdue(now):
-                    self._reminders += 1
-                    restart = self._reminders >= REMINDERS_BEFORE_RESTART
-                    if restart:
-                        self._reminders = 0
-                    self._reannounce(restart, f"waited {waited:.1f} s for {waiting}")
+                    # Only a reminder: a slow graph (a flood, a loaded machine) must not lose
+                    # its progress to a timeout. Lost chunks show as a gap, or the sim's
+                    # re-sent last chunk fills the tail.
+                    self._reannounce(False, f"waited {waited:.1f} s for {waiting}")
                 if self.options.peer_timeout and waited >= self.options.peer_timeout:
                     level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
             else:
