@@ -180,11 +180,14 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
 
 
 class TaskSpec(NamedTuple):
-    """What a learner needs to know about a task without simulating it."""
+    """What a learner needs to know about a task without simulating it (the action bounds:
+    for the policy files a robot acts with, see ``Policy.to_message_parts``)."""
 
     obs_dim: int
     act_dim: int
     cost_names: tuple[str, ...]
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
 
     @property
     def num_costs(self) -> int:
@@ -192,17 +195,21 @@ class TaskSpec(NamedTuple):
 
 
 def task_spec(task: str) -> TaskSpec:
-    """Observation/action sizes and cost names of a registered task (builds one env)."""
+    """Observation/action sizes, cost names and action bounds of a registered task (builds
+    one env)."""
     import gymnasium
 
     import safe_sim_bridge  # noqa: F401  (registers the tasks)
 
     env = gymnasium.make(task, disable_env_checker=True)
     try:
+        space = env.action_space
         return TaskSpec(
             int(np.prod(env.observation_space.shape)),
-            int(np.prod(env.action_space.shape)),
+            int(np.prod(space.shape)),
             tuple(env.unwrapped.cost_names),
+            tuple(float(v) for v in np.asarray(space.low, np.float64).ravel()),
+            tuple(float(v) for v in np.asarray(space.high, np.float64).ravel()),
         )
     finally:
         env.close()

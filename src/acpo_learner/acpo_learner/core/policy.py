@@ -15,6 +15,9 @@ import torch
 
 from acpo_learner.core.networks import LOG_2PI, GaussianActor
 
+#: The ``format`` metadata entry of a policy message or policy file (see
+#: :meth:`Policy.to_message_parts`; ``acpo_runtime`` reads such files without torch).
+POLICY_FORMAT = "acpo-policy/1"
 #: Rows of standard-normal noise :meth:`Policy.act` draws at a time (rounded to a multiple of N).
 NOISE_BLOCK_ROWS = 256
 
@@ -161,17 +164,42 @@ class Policy:
         self.set_normalizer(tensors["obs_mean"], tensors["obs_inv_std"])
 
     # ------------------------------------------------------------ as a policy message
-    def to_message_parts(self, seed: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-        """Tensors (numpy) and string metadata for a policy message: everything an executor
-        needs to rebuild this policy, and the run seed it reseeds its sampling with."""
+    def to_message_parts(
+        self,
+        seed: int,
+        *,
+        task: str = "",
+        algorithm: str = "",
+        action_low: Sequence[float] = (),
+        action_high: Sequence[float] = (),
+    ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+        """Tensors (numpy) and string metadata for a policy message or a policy file:
+        everything an executor needs to rebuild this policy, the run seed it reseeds its
+        sampling with, and what a robot needs to act with it (``acpo_runtime``).
+
+        Metadata keys (all strings): ``format`` (:data:`POLICY_FORMAT`), ``obs_dim``,
+        ``act_dim``, ``hidden`` (comma-separated layer widths), ``obs_clip``, ``seed``; and,
+        when given, ``task``, ``algorithm`` and ``action_low``/``action_high`` (the task's
+        action bounds, ``act_dim`` comma-separated floats each, written with ``repr`` so they
+        read back exactly): the policy acts in [-1, 1], which maps affinely onto them (as
+        ``safe_sim_bridge.vector.scale_action`` does, then clipped)."""
         tensors = {k: v.numpy() for k, v in self.export().items()}
         metadata = {
+            "format": POLICY_FORMAT,
             "obs_dim": str(self.obs_dim),
             "act_dim": str(self.act_dim),
             "hidden": ",".join(str(h) for h in self.hidden),
             "obs_clip": repr(float(self.obs_clip)),
             "seed": str(int(seed)),
         }
+        if task:
+            metadata["task"] = str(task)
+        if algorithm:
+            metadata["algorithm"] = str(algorithm)
+        if len(action_low) or len(action_high):
+            low, high = _bounds(action_low, action_high, self.act_dim)
+            metadata["action_low"] = ",".join(repr(float(v)) for v in low)
+            metadata["action_high"] = ",".join(repr(float(v)) for v in high)
         return tensors, metadata
 
     @classmethod
@@ -179,7 +207,10 @@ class Policy:
         cls, tensors: dict[str, np.ndarray], metadata: dict[str, str]
     ) -> tuple[Policy, int]:
         """Inverse of :meth:`to_message_parts`: ``(policy, run seed)``. Raises ``ValueError``
-        on missing/invalid metadata or tensors of the wrong shape."""
+        on missing/invalid metadata or tensors of the wrong shape. Metadata written before
+        ``format``, ``task``, ``algorithm`` and the action bounds existed is accepted; when
+        present they must be valid (another ``format``, bounds not of ``act_dim`` finite
+        floats with ``low <= high``: ``ValueError``)."""
         try:
             obs_dim, act_dim = int(metadata["obs_dim"]), int(metadata["act_dim"])
             hidden = tuple(int(h) for h in metadata["hidden"].split(",") if h)
@@ -188,6 +219,17 @@ class Policy:
             raise ValueError(f"policy metadata is incomplete or invalid: {err}") from None
         if min(obs_dim, act_dim, *hidden) < 1 or len(hidden) > 16 or max(hidden) > 65536:
             raise ValueError("policy metadata has implausible sizes")
+        if metadata.get("format", POLICY_FORMAT) != POLICY_FORMAT:
+            raise ValueError(
+                f"policy metadata has format {metadata['format'][:40]!r}, not {POLICY_FORMAT!r}"
+            )
+        if "action_low" in metadata or "action_high" in metadata:
+            try:
+                low = [float(v) for v in metadata["action_low"].split(",")]
+                high = [float(v) for v in metadata["action_high"].split(",")]
+            except (KeyError, ValueError) as err:
+                raise ValueError(f"policy action bounds are invalid: {err}") from None
+            _bounds(low, high, act_dim)
         policy = cls(obs_dim, act_dim, hidden, obs_clip)
         for key in ("obs_mean", "obs_inv_std"):
             if key not in tensors or tuple(tensors[key].shape) != (obs_dim,):
@@ -197,3 +239,16 @@ class Policy:
         except (KeyError, RuntimeError) as err:
             raise ValueError(f"policy tensors do not match the metadata: {err}") from None
         return policy, seed
+
+
+def _bounds(
+    low: Sequence[float], high: Sequence[float], act_dim: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Action bounds as float64 arrays of ``act_dim``; ``ValueError`` unless finite with
+    ``low <= high``."""
+    lo, hi = np.asarray(low, np.float64).ravel(), np.asarray(high, np.float64).ravel()
+    if lo.shape != (act_dim,) or hi.shape != (act_dim,):
+        raise ValueError(f"action bounds of {lo.size} and {hi.size} values for act_dim {act_dim}")
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
+        raise ValueError("action bounds must be finite with low <= high")
+    return lo, hi
