@@ -31,6 +31,7 @@ setup(
             "acpo-train = acpo_learner.cli.train:main",
             "acpo-eval = acpo_learner.cli.evaluate:main",
             "acpo-plot = acpo_learner.cli.plot:main",
+            "acpo-export = acpo_learner.cli.export:main",
             "acpo-stack = acpo_learner.nodes.stack:main",
             "stack = acpo_learner.nodes.stack:main",
             "learner_node = acpo_learner.nodes.learner_node:main",
