@@ -602,6 +602,7 @@ def export_record(plan: Plan, args) -> Path | None:
     not finished or has no checkpoint to take the policy from."""
     from safetensors.numpy import save_file
 
+    from acpo_learner.cli.export import policy_parts
     from acpo_learner.runner import load_algorithm
 
     if args.results is None or run_state(plan.run_dir, plan.target_epoch) != "done":
@@ -619,11 +620,8 @@ def export_record(plan: Plan, args) -> Path | None:
     for ev in plan.run_dir.glob(f"eval_epoch{epoch:06d}_*.json"):
         shutil.copyfile(ev, dst / ev.name)
     if not (dst / POLICY_FILE).exists():
-        algo, _ = load_algorithm(plan.run_dir)
-        tensors, metadata = algo.policy.to_message_parts(plan.seed)
-        metadata.update(
-            format="acpo-policy/1", task=plan.task, algorithm=plan.algo, epoch=str(algo.epoch)
-        )
+        algo, meta = load_algorithm(plan.run_dir)
+        tensors, metadata = policy_parts(algo, meta)  # as acpo-export writes it
         save_file(tensors, str(dst / f"{POLICY_FILE}.tmp"), metadata=metadata)
         (dst / f"{POLICY_FILE}.tmp").replace(dst / POLICY_FILE)
     return dst
