@@ -330,8 +330,13 @@ class LearnerNode(LifecycleNode):
 
     def _publish_policy(self) -> None:
         algo, run = self.session.algo, self.run
-        tensors, metadata = algo.policy.to_message_parts(run.seed)
-        metadata["algorithm"] = algo.name
+        tensors, metadata = algo.policy.to_message_parts(
+            run.seed,
+            task=run.task,
+            algorithm=algo.name,
+            action_low=self.spec.action_low,
+            action_high=self.spec.action_high,
+        )
         metadata.update(
             announced_settings(
                 run.task,

@@ -134,12 +134,13 @@ class PolicyExecutor(Node):
         self.create_timer(self.config.status_period, self._on_tick)
 
     def _serve_file(self, path: str) -> None:
+        from acpo_learner.cli.export import policy_parts
         from acpo_learner.runner import load_algorithm
         from safe_sim_bridge.lockstep import announced_settings
 
         algo, meta = load_algorithm(path)
         run = meta["run"]
-        tensors, metadata = algo.policy.to_message_parts(int(run["seed"]))
+        tensors, metadata = policy_parts(algo, meta)  # what acpo-export writes
         steps = int(meta["algorithm_config"]["steps_per_epoch"])
         metadata.update(
             announced_settings(run["task"], int(run["num_envs"]), 1, int(run["seed"]), steps)
