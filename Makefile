@@ -34,7 +34,7 @@ $(VENV)/.installed: requirements.txt requirements-ros.txt requirements-colcon.tx
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet -r requirements.txt -r requirements-ros.txt
 	$(PIP) install --quiet --no-deps --no-build-isolation \
-		-e src/acpo_msgs_py -e src/safe_sim_bridge -e src/acpo_learner
+		-e src/acpo_msgs_py -e src/safe_sim_bridge -e src/acpo_learner -e src/acpo_runtime
 	# colcon pins setuptools<80, so it goes last (docs: ros2.md §1).
 	$(PIP) install --quiet -r requirements-colcon.txt
 	touch $@

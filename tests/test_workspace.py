@@ -21,10 +21,11 @@ from catkin_pkg.package import InvalidPackage, Package, parse_package, parse_pac
 
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "src"
-PACKAGES = ("acpo_msgs_py", "safe_sim_bridge", "acpo_learner")
+PACKAGES = ("acpo_msgs_py", "safe_sim_bridge", "acpo_learner", "acpo_runtime")
 
 #: Dependencies each manifest must declare (more may be added): ros2.md §2.1 and the package
-#: roles of architecture.md §1 (learner uses sim tasks and msgs; sim uses msgs).
+#: roles of architecture.md §1 (learner uses sim tasks and msgs; sim uses msgs; the robot-side
+#: runtime uses msgs' parameter helpers and nothing of the training packages).
 REQUIRED_DEPENDS: dict[str, dict[str, set[str]]] = {
     "acpo_msgs_py": {"exec": {"python3-numpy"}, "test": {"python3-pytest"}},
     "safe_sim_bridge": {
@@ -37,13 +38,19 @@ REQUIRED_DEPENDS: dict[str, dict[str, set[str]]] = {
         "exec": {"acpo_msgs_py", "safe_sim_bridge", "python3-numpy"},
         "test": {"python3-pytest"},
     },
+    "acpo_runtime": {
+        "build": {"acpo_msgs_py"},
+        "exec": {"acpo_msgs_py", "python3-numpy", "rclpy", "std_msgs", "diagnostic_msgs"},
+        "test": {"python3-pytest"},
+    },
 }
 
 #: Console scripts that must land in ``lib/<pkg>/`` for ``ros2 run`` (ros2.md §2.2).
 CONSOLE_SCRIPTS: dict[str, tuple[str, ...]] = {
     "acpo_msgs_py": (),
     "safe_sim_bridge": (),
-    "acpo_learner": ("acpo-train", "acpo-eval", "acpo-plot"),
+    "acpo_learner": ("acpo-train", "acpo-eval", "acpo-plot", "acpo-export"),
+    "acpo_runtime": ("deploy_node",),
 }
 
 #: Per-command limit. The whole build measured ~2.5 s on our 2-core machines, so the colcon tests
@@ -93,8 +100,9 @@ def _setup_keywords(package: str) -> dict[str, object]:
 # (a) manifests
 
 
-def test_workspace_has_exactly_the_three_packages() -> None:
-    """src/ holds the three packages of the architecture, each with a package.xml."""
+def test_workspace_has_exactly_its_packages() -> None:
+    """src/ holds the packages of the architecture (:data:`PACKAGES`), each with a
+    package.xml."""
     assert sorted(path.parent.name for path in SRC.glob("*/package.xml")) == sorted(PACKAGES)
 
 
@@ -200,7 +208,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_colcon_identifies_ament_python(workspace: Path) -> None:
-    """ros2.md §1 row 13: colcon lists the three packages as ``ros.ament_python`` (a manifest
+    """ros2.md §1 row 13: colcon lists every package as ``ros.ament_python`` (a manifest
     catkin_pkg rejects would show up as plain ``python``)."""
     listed = {}
     for line in _run_colcon(workspace, "list").splitlines():
