@@ -24,7 +24,14 @@ from acpo_learner.runner import RunConfig, train
 TASK = "SafetyHalfCheetahVelocity-v1"
 SHARED = {"task": TASK, "num_envs": 2, "seed": 7, "steps_per_epoch": 1000}
 ALGO = {"total_steps": 4000, "update_iters": 2, "batch_size": 250}
-PEER_TIMEOUT = 2.0  # short, so that a 3 s pause is reported by the watchdogs
+PEER_TIMEOUT = 1.5  # short, so that a pause is reported by the watchdogs
+PAUSE = 6.0  # longer than an epoch's remainder + PEER_TIMEOUT, even on a loaded machine
+#: Who waits for a paused node, and what its log then says.
+WAITER = {
+    "sim": ("executor", "for an observation from the sim"),
+    "executor": ("sim", "from the executor"),
+    "learner": ("sim", "from the learner"),
+}
 WAIT = 240.0  # generous deadlines: the machine may be loaded
 
 
@@ -125,12 +132,14 @@ def test_kill_the_learner_during_its_update(graph, offline):
 def test_pause_a_node_and_the_watchdogs_report_it(graph, offline, node):
     graph.start_all()
     _mid_epoch(graph, 1)
-    marks = {n: len(graph.text(n)) for n in ("sim", "executor", "learner")}
-    graph.pause(node, 3.0)
+    waiter, text = WAITER[node]
+    mark = len(graph.text(waiter))
+    graph.pause(node, PAUSE)
     _finish_and_compare(graph, offline)
-    # Somebody waited for the paused node longer than peer_timeout, and said so.
-    waited = [n for n in marks if n != node and "waited " in graph.text(n)[marks[n] :]]
-    assert waited, graph.tails()
+    # The peer waiting for the paused node said so (log; /diagnostics: test_hostile.py).
+    assert "waited " in graph.text(waiter)[mark:] and text in graph.text(waiter)[mark:], (
+        graph.tails()
+    )
 
 
 def test_truncated_checkpoints_give_one_error_line_and_exit_1(graph, offline):
