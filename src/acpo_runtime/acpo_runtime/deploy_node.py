@@ -171,10 +171,9 @@ class DeployNode(Node):
             )
 
     def _on_tick(self) -> None:
-        decision = self.core.tick(time.monotonic())
-        self._publish_action(decision.action)
-        level = self.core.status(time.monotonic()).level
-        if level != self._level:  # say so at once, not at the next status period
+        now = time.monotonic()
+        self._publish_action(self.core.tick(now).action)
+        if self.core.level(now) != self._level:  # say so at once, not at the next period
             self._publish_status()
 
     def _publish_action(self, action: np.ndarray) -> None:

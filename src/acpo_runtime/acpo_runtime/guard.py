@@ -137,22 +137,30 @@ class DeployCore:
         return decision
 
     # ------------------------------------------------------------------ diagnostics
+    def level(self, now: float) -> str:
+        """The level of :meth:`status` alone (cheap: the node checks it on every tick)."""
+        if self.rejected:
+            return "ERROR"
+        if self.obs is None or now - self.obs_time > self.deadline_s:
+            return "WARN"
+        return "OK"
+
     def status(self, now: float) -> Status:
         """The diagnostic of the current state: what a tick at ``now`` would do, and why."""
         held = self.obs is not None
         age = now - self.obs_time if held else float("nan")
         safe = f"publishing the safe action ({self.safe_action})"
+        level = self.level(now)
         if self.rejected:
-            level, message = "ERROR", f"malformed observation ({self.rejected}); {safe}"
+            message = f"malformed observation ({self.rejected}); {safe}"
         elif not held:
-            level, message = "WARN", f"no observation yet; {safe}"
-        elif age > self.deadline_s:
-            level = "WARN"
+            message = f"no observation yet; {safe}"
+        elif level == "WARN":
             message = (
                 f"observation {age:.3f} s old, over the deadline of {self.deadline_s:g} s; {safe}"
             )
         else:
-            level, message = "OK", f"acting on observations (newest {age * 1e3:.1f} ms old)"
+            message = f"acting on observations (newest {age * 1e3:.1f} ms old)"
         values = {k: str(v) for k, v in self.counters.items()}
         values["observation_age_s"] = f"{age:.4f}" if held else "none"
         values["deadline_s"] = f"{self.deadline_s:g}"
