@@ -7,8 +7,9 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 PIP := $(BIN)/python -m pip
+TRAIN_RUN_DIR ?= runs/acpo-halfcheetah-s0
 TRAIN_ARGS ?= --task SafetyHalfCheetahVelocity-v1 --algo acpo --steps 1000000 --num-envs 8 \
-              --seed 0 --run-dir runs/acpo-halfcheetah-s0
+              --seed 0 --run-dir $(TRAIN_RUN_DIR)
 PYTEST_ARGS ?=
 # DDS stays on this host (LOCALHOST discovery) and on a per-run domain.
 ROS_DOMAIN_ID ?= $(shell shuf -i 1-100 -n 1)
@@ -45,9 +46,12 @@ $(VENV)/.test-installed: $(VENV)/.installed requirements-test.txt
 	$(PIP) install --quiet -r requirements-test.txt
 	touch $@
 
+# A second `make train` continues the run (or, if it is complete, does nothing) instead of
+# refusing to write into a run dir that holds a run.
 train: install
+	@resume=false; [ -e $(TRAIN_RUN_DIR)/checkpoints/latest.json ] && resume=true; \
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) \
-		$(BIN)/acpo-stack $(TRAIN_ARGS)
+		$(BIN)/acpo-stack $(TRAIN_ARGS) --resume $$resume
 
 test: test-deps
 	$(BIN)/ruff check .

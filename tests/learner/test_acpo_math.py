@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -18,8 +20,14 @@ from acpo_learner.algos.acpo import (
 )
 from acpo_learner.algos.base import Batch, PolicyEval, pessimistic_cost_surrogate
 
+# The golden values are the ACPO code's recursion (ρ 0.01, ϑ 0.1, ϱ 2e-4, σ ≡ 5, ξ₀ = −L̂₀).
 GOLDEN_CONFIG = ACPOConfig(
-    rho=0.01, xi_lr=0.1, lambda_lr=2e-4, lambda_init=0.001, sigma_schedule="constant"
+    rho=0.01,
+    xi_lr=0.1,
+    lambda_lr=2e-4,
+    lambda_init=0.001,
+    sigma_schedule="constant",
+    xi_init="neg_residual",
 )
 
 
@@ -121,16 +129,16 @@ def test_exact_admm_keeps_lambda_in_zero_sigma():
 
 
 def test_sigma_schedule():
-    config = ACPOConfig()
+    config = ACPOConfig(sigma_schedule="linear_warmup")
     assert sigma_at(config, 0) == pytest.approx(1.0)
     assert sigma_at(config, 1) == pytest.approx(1.08)
     assert sigma_at(config, 50) == pytest.approx(5.0)
     assert sigma_at(config, 500) == pytest.approx(5.0)
-    assert sigma_at(ACPOConfig(sigma_schedule="constant"), 0) == pytest.approx(5.0)
+    assert sigma_at(ACPOConfig(), 0) == pytest.approx(5.0)  # the default: constant
 
 
 def test_lambda_projection():
-    config = ACPOConfig(lambda_projection="zero_sigma")
+    config = dataclasses.replace(GOLDEN_CONFIG, lambda_projection="zero_sigma")
     state = ADMMState(xi=np.zeros(1), lam=np.zeros(1), initialized=True)
     new, _ = admm_step(state, np.array([-1e6]), config, sigma=5.0)
     assert new.lam[0] == 0.0
@@ -156,7 +164,7 @@ def test_quadratic_gradient_is_w_times_cost_surrogate_gradient():
     """§2.2: ∇Loss = −κ∇S_r + κ w_B ∇S_c with w_B = λ + ρ(L̂_c(θ;B) + ξ) (finite check)."""
     rng = np.random.default_rng(0)
     mb = _minibatch(rng)
-    config = ACPOConfig(rho=0.05, surrogate_scale=1.0)
+    config = ACPOConfig(rho=0.05, surrogate_scale=1.0, policy_slack="fixed")
     offset, xi, lam = (torch.tensor([v], dtype=torch.float64) for v in (3.0, -1.0, 0.2))
     logp = torch.tensor(rng.normal(scale=0.1, size=16), requires_grad=True)
     pe = PolicyEval(logp, torch.exp(logp - mb.logp_old), None, None)

@@ -368,7 +368,7 @@ def test_a_failed_start_releases_the_lock(tmp_path):
         ({"num_envs": 4}, {}, "num_envs from 2 to 4"),
         ({"clip_actions": False}, {}, "clip_actions from True to False"),
         ({}, {"actor_lr": 1e-3}, "actor_lr from 0.0003 to 0.001"),
-        ({}, {"rho": 0.5, "gamma": 0.9}, "gamma from 0.99 to 0.9, rho from 0.01 to 0.5"),
+        ({}, {"rho": 0.5, "gamma": 0.9}, "gamma from 0.99 to 0.9, rho from 0.1 to 0.5"),
         ({}, {"cost_limit": (5.0,)}, "cost_limit from (10.0,) to (5.0,)"),
     ],
 )

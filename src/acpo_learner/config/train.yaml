@@ -64,17 +64,17 @@
     jc_window: 50
     torch_threads: 1
     grad_backend: auto
-    rho: 0.01
-    xi_lr: 0.1
-    lambda_lr: 0.0002
+    rho: 0.1
+    xi_lr: 1.0
+    lambda_lr: 0.01
     lambda_init: 0.001
     sigma_init: 1.0
     sigma_max: 5.0
     sigma_warmup_epochs: 50
-    sigma_schedule: linear_warmup
-    xi_init: neg_residual
-    policy_slack: fixed
-    cost_margin: 0.0
+    sigma_schedule: constant
+    xi_init: xi_star
+    policy_slack: exact
+    cost_margin: 0.1
     admm_update: per_epoch
     surrogate_scale: 1.0
     cost_clip: pessimistic_max

@@ -46,33 +46,43 @@ XI_BRANCH_POSITIVE, XI_BRANCH_ZERO, XI_BRANCH_NEGATIVE = 1.0, 0.0, -1.0
 
 @dataclass(frozen=True)
 class ACPOConfig(OnPolicyConfig):
-    """ACPO hyperparameters (algorithms.md §2.5); the rest as the shared table §1.6."""
+    """ACPO hyperparameters (algorithms.md §2.5); the rest as the shared table §1.6.
 
-    rho: float = option(0.01, "ADMM penalty rho (proportional gain on the residual)", low=0.0)
-    xi_lr: float = option(0.1, "slack smoothing weight vartheta", low=0.0, high=1.0)
-    lambda_lr: float = option(0.0002, "multiplier step varrho", low=0.0)
+    The defaults are this project's, chosen to keep the constraint at any budget (§2.5):
+    Theorem 3's PI gains at CPPOPID's K_p = ρ = 0.1, K_i = ϱ = 0.01; the slack minimised with
+    the policy (w = clip(λ + ρ L_c, 0, σ), never negative); the exact slack step (ϑ = 1,
+    ξ₀ = ξ*); σ ≡ 5 (no warm-up, nothing tied to the run's length); a 10 % margin below the
+    limit. ``preset_config('acpo-code')`` and ``preset_config('paper')`` give the published
+    variants.
+    """
+
+    rho: float = option(0.1, "ADMM penalty rho (proportional gain on the residual)", low=0.0)
+    xi_lr: float = option(
+        1.0, "slack smoothing weight vartheta (1 = exact slack step)", low=0.0, high=1.0
+    )
+    lambda_lr: float = option(0.01, "multiplier step varrho (integral gain)", low=0.0)
     lambda_init: float = option(0.001, "initial multiplier lambda_0")
     sigma_init: float = option(1.0, "initial exact-penalty weight sigma_0", low=0.0)
     sigma_max: float = option(5.0, "final exact-penalty weight sigma_max", low=0.0)
     sigma_warmup_epochs: int = option(50, "epochs of the linear sigma warm-up", low=1)
     sigma_schedule: str = option(
-        "linear_warmup",
+        "constant",
         "sigma schedule ('constant' = ACPO code)",
         choices=("linear_warmup", "constant"),
     )
     xi_init: str = option(
-        "neg_residual",
+        "xi_star",
         "slack on the first ADMM step",
         choices=("neg_residual", "zero", "neg_residual_clip", "xi_star"),
     )
     policy_slack: str = option(
-        "fixed",
+        "exact",
         "slack in the policy step: 'fixed' (ADMM: the last ADMM step's xi) or 'exact' "
         "(minimised jointly in closed form: w = clip(lambda + rho L_c, 0, sigma))",
         choices=("fixed", "exact"),
     )
     cost_margin: float = option(
-        0.0,
+        0.1,
         "safety margin as a fraction of the cost limit: the slack's lower bound is "
         "margin * b, so the constraint the controller holds is J_c <= (1 - margin) b",
         low=0.0,
