@@ -95,16 +95,31 @@ def test_autograd_backend_gives_the_hand_update(name):
     _assert_same_run(_train(name, "hand"), _train(name, "autograd"), rtol=2e-4, atol=2e-5)
 
 
+def _compiled(name: str, **overrides):
+    """:func:`_train` on the compiled backend, which must not have fallen back to ``hand``
+    (a fallback would make the comparison trivially true)."""
+    run = _train(name, "compiled", **overrides)
+    assert run[0].core.grad_backend == "compiled", "the compiled step fell back to hand"
+    return run
+
+
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 def test_compiled_backend_gives_the_hand_update(name):
-    _assert_same_run(_train(name, "hand"), _train(name, "compiled"), rtol=2e-4, atol=2e-5)
+    _assert_same_run(_train(name, "hand"), _compiled(name), rtol=2e-4, atol=2e-5)
 
 
-def test_compiled_acpo_exact_slack_and_entropy_bonus():
-    """Options that change the loss's shape: the exact-slack ACPO term and the entropy bonus."""
-    overrides = {"policy_slack": "exact", "entropy_coef": 0.01, "xi_lr": 1.0}
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"policy_slack": "fixed", "entropy_coef": 0.01, "xi_lr": 0.1},  # the ADMM square
+        {"policy_slack": "exact", "sigma_max": 0.05},  # w at the cap σ
+        {"sigma_schedule": "linear_warmup"},  # σ changes every epoch: no recompilation
+    ],
+)
+def test_compiled_acpo_variants(overrides):
+    """Options that change the loss's shape: both slack forms, the cap, the entropy bonus."""
     hand = _train("acpo", "hand", **overrides)
-    _assert_same_run(hand, _train("acpo", "compiled", **overrides), rtol=2e-4, atol=2e-5)
+    _assert_same_run(hand, _compiled("acpo", **overrides), rtol=2e-4, atol=2e-5)
 
 
 def test_a_failed_compilation_falls_back_to_the_hand_backend(monkeypatch, caplog):

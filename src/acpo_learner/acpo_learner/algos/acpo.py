@@ -247,7 +247,9 @@ def proximal_term(
         torch.zeros_like(u),
         torch.where(ru <= sigma, 0.5 * rho * (u * u), sigma * u - 0.5 * sigma * sigma / rho),
     )
-    return value, torch.clamp(ru.detach(), 0.0, sigma)
+    # min(max(ρu, 0), σ) with σ a float or a 0-d tensor (the compiled step passes a tensor)
+    w = torch.minimum(torch.clamp(ru.detach(), min=0.0), torch.as_tensor(sigma, dtype=ru.dtype))
+    return value, w
 
 
 def acpo_actor_loss(
