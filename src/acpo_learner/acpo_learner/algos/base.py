@@ -476,25 +476,31 @@ class OnPolicyCore:
             if isinstance(actor_loss, PolicyLoss):
                 step_loss = actor_loss.eager(self.grad_backend, pass_consts)
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
-            for mb in shuffled.minibatches(bs):
-                minibatches += 1
-                if compiled is not None:
-                    try:
-                        row, keys, mse = compiled(mb, pass_consts)
-                    except CompileUnavailable as error:
-                        LOGGER.warning("torch.compile failed (%s); using grad_backend=hand", error)
-                        self._grad_backend, compiled = "hand", None
-                        if isinstance(actor_loss, PolicyLoss):
-                            step_loss = actor_loss.eager("hand", pass_consts)
-                    else:
-                        mse_rows.append(mse)
-                        if row is not None:
-                            rows.append(row)
-                        continue
-                mse_rows.append(self._critic_step(mb))
-                if train_actor:
-                    row, keys = self._actor_step(mb, step_loss)
-                    rows.append(row)
+            # After the first pass every minibatch shape of the epoch has been compiled:
+            # dynamo then only tells its programs apart instead of checking every guard.
+            stance = compiled is not None and pass_index > 0
+            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=stance):
+                for mb in shuffled.minibatches(bs):
+                    minibatches += 1
+                    if compiled is not None:
+                        try:
+                            row, keys, mse = compiled(mb, pass_consts)
+                        except CompileUnavailable as error:
+                            LOGGER.warning(
+                                "torch.compile failed (%s); using grad_backend=hand", error
+                            )
+                            self._grad_backend, compiled = "hand", None
+                            if isinstance(actor_loss, PolicyLoss):
+                                step_loss = actor_loss.eager("hand", pass_consts)
+                        else:
+                            mse_rows.append(mse)
+                            if row is not None:
+                                rows.append(row)
+                            continue
+                    mse_rows.append(self._critic_step(mb))
+                    if train_actor:
+                        row, keys = self._actor_step(mb, step_loss)
+                        rows.append(row)
             passes = pass_index + 1
             if train_actor:
                 kl = self.kl_old_new(batch)

@@ -139,7 +139,7 @@ class CompiledStep:
             c_hyper: torch.Tensor,
             mb: Batch,
             consts: tuple[torch.Tensor, ...],
-        ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        ) -> tuple[torch.Tensor | None, torch.Tensor]:
             # Critics: Σ_heads trained MSE (each head's parameters see only its own term),
             # + critic_l2 Σ param² per trained head; per-head clipping; Adam.
             def critic_objective(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -159,7 +159,7 @@ class CompiledStep:
             c_table = c_table * torch.clamp(max_norm / (norms + 1e-6), max=1.0)
             _adam(critic_flat, c_table.view(-1), c_m, c_v, c_hyper, c_betas, c_eps)
             if reference is None:
-                return {}, mse
+                return None, mse
 
             # Actor: the algorithm's reference loss through autograd; joint clipping; Adam.
             def actor_objective(
@@ -179,23 +179,38 @@ class CompiledStep:
             total = torch.linalg.vector_norm(a_grad)
             a_grad = a_grad * torch.clamp(max_norm / (total + 1e-6), max=1.0)
             _adam(actor_flat, a_grad, a_m, a_v, a_hyper, a_betas, a_eps)
-            return {**stats, "loss/policy": value}, mse
+            return torch.stack([*stats.values(), value]), mse
 
         self._step: Callable = torch.compile(
             step, fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
         )
         self.train_actor = train_actor and reference is not None
+        self.reference = reference
         self.verified = False  # set after the first call compiled and ran
+        self.keys: list[str] = []  # names of the stacked actor statistics
+        # Each step's Adam scalars, written in place through numpy views (no operator call).
+        self._a_hyper, self._c_hyper = torch.zeros(2), torch.zeros(2)
+        self._a_view, self._c_view = self._a_hyper.numpy(), self._c_hyper.numpy()
 
     @staticmethod
-    def _hyper(optimizer) -> torch.Tensor:
-        """Advance an :class:`~acpo_learner.core.optim.Adam`'s step count; its step's
-        ``(lr / bc1, sqrt(bc2))`` for :func:`_adam`."""
+    def _advance(optimizer, view) -> None:
+        """Advance an :class:`~acpo_learner.core.optim.Adam`'s step count and write its
+        step's ``(lr / bc1, sqrt(bc2))`` for :func:`_adam` into ``view``."""
         optimizer.step_count += 1
         beta1, beta2 = optimizer.betas
-        bc1 = 1.0 - beta1**optimizer.step_count
-        bc2 = 1.0 - beta2**optimizer.step_count
-        return torch.tensor([optimizer.lr / bc1, math.sqrt(bc2)])
+        view[0] = optimizer.lr / (1.0 - beta1**optimizer.step_count)
+        view[1] = math.sqrt(1.0 - beta2**optimizer.step_count)
+
+    def _stat_keys(self, mb: Batch, consts: tuple[torch.Tensor, ...]) -> list[str]:
+        """The names of the reference loss's statistics (one eager evaluation, once)."""
+        from acpo_learner.algos.base import PolicyEval
+
+        with torch.no_grad():
+            mean, log_std = self.core.actor(mb.obs)
+            logp = gaussian_log_prob(mb.act, mean, log_std)
+            pe = PolicyEval(logp, torch.exp(logp - mb.logp_old), mean, log_std)
+            _, stats = self.reference(mb, pe, *consts)
+        return [*stats, "loss/policy"]
 
     def __call__(
         self, mb: Batch, consts: tuple[torch.Tensor, ...]
@@ -204,10 +219,14 @@ class CompiledStep:
         names, and each critic head's MSE."""
         core = self.core
         a_opt, c_opt = core.actor_optimizer, core.critic_optimizer
-        c_hyper = self._hyper(c_opt)
-        a_hyper = self._hyper(a_opt) if self.train_actor else torch.zeros(2)
+        if self.train_actor and not self.keys:
+            self.keys = self._stat_keys(mb, consts)
+        self._advance(c_opt, self._c_view)
+        if self.train_actor:
+            self._advance(a_opt, self._a_view)
         args = (core.actor_flat, core.critic_flat, a_opt.exp_avg[0], a_opt.exp_avg_sq[0])
-        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], a_hyper, c_hyper, mb, tuple(consts))
+        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], self._a_hyper, self._c_hyper)
+        args += (mb, tuple(consts))
         if self.verified:
             stats, mse = self._step(*args)
         else:
@@ -219,6 +238,4 @@ class CompiledStep:
                     a_opt.step_count -= 1
                 raise CompileUnavailable(str(error).splitlines()[0][:200]) from error
             self.verified = True
-        if not self.train_actor:
-            return None, [], mse
-        return torch.stack(list(stats.values())), list(stats), mse
+        return stats, self.keys, mse
