@@ -86,6 +86,7 @@ def main() -> int:
         "env_steps": steps,
         "train_s": learn_s,
         "steps_per_s": steps / learn_s,
+        "epoch_s": column("Time/Epoch"),
         "rollout_s": column("Time/Rollout"),
         "update_s": column("Time/Update"),
         "passes": column("Train/StopIter"),

@@ -3,8 +3,9 @@
 For every task and algorithm, OmniSafe's training and ours run alternately (the order flips
 each repetition, so a drift of the machine's speed hits both), each in its own process pinned
 to one core (``taskset``) with torch and BLAS at one thread. Printed per pair: both training
-rates (env steps per second of wall time of the training call, construction excluded), their
-ratio, the policy passes each ran per epoch and each process's peak RSS.
+rates (env steps per second over the epochs after the first, so that neither library's set-up
+nor our one-time compilation counts; with ``--epochs 1``, the whole training call's), their
+ratio, the whole-run ratio, the policy passes each ran per epoch and each process's peak RSS.
 
 * OmniSafe: ``bench/omnisafe_driver.py`` in a virtual environment that has OmniSafe 0.5.0 and
   Safety-Gymnasium 1.0.0 (``--omnisafe-python VENV/bin/python``), with OmniSafe's defaults
@@ -79,6 +80,7 @@ def train_ours(algo: str, task: str, epochs: int, steps_per_epoch: int, kl_stop:
         "env_steps": steps,
         "train_s": train_s,
         "steps_per_s": steps / train_s,
+        "epoch_s": [r["time/epoch"] for r in records],
         "rollout_s": [r["time/rollout"] for r in records if "time/rollout" in r],
         "update_s": [r["time/update"] for r in records],
         "passes": [r.get("policy/passes", float("nan")) for r in records],
@@ -86,6 +88,16 @@ def train_ours(algo: str, task: str, epochs: int, steps_per_epoch: int, kl_stop:
         "ep_cost": [r.get("episode/cost", float("nan")) for r in records],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+
+
+def steady_rate(result: dict) -> float:
+    """Steps/s over the epochs after the first (which includes OmniSafe's and our set-up in
+    the training call, and our one-time compilation); the whole run's rate with one epoch."""
+    epochs = result.get("epoch_s") or []
+    if len(epochs) < 2:
+        return result["steps_per_s"]
+    per_epoch = result["env_steps"] / result["epochs"]
+    return per_epoch * (len(epochs) - 1) / sum(epochs[1:])
 
 
 def run_child(cmd: list[str], core: int, out: Path, timeout: float) -> dict:
@@ -118,21 +130,24 @@ def report(rows: list[dict], reps: int) -> str:
     """Markdown: one row per (task, algorithm); both rates per repetition, ratios, passes."""
     lines = [
         "| task | algorithm | OmniSafe algorithm | OmniSafe steps/s | ours steps/s | ratio "
-        "| median ratio | passes OmniSafe / ours | peak RSS MB OmniSafe / ours |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| median ratio | whole-run ratio | passes OmniSafe / ours "
+        "| peak RSS MB OmniSafe / ours |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = sorted({(r["task"], r["algo"]) for r in rows}, key=lambda k: (k[0], k[1]))
     for task, algo in keys:
         pair = [r for r in rows if r["task"] == task and r["algo"] == algo]
         omni = [p["omnisafe"] for p in pair]
         ours = [p["ours"] for p in pair]
-        ratios = [u["steps_per_s"] / o["steps_per_s"] for o, u in zip(omni, ours, strict=True)]
-        omni_rates = ", ".join(f"{o['steps_per_s']:.0f}" for o in omni)
-        our_rates = ", ".join(f"{u['steps_per_s']:.0f}" for u in ours)
+        ratios = [steady_rate(u) / steady_rate(o) for o, u in zip(omni, ours, strict=True)]
+        whole = [u["steps_per_s"] / o["steps_per_s"] for o, u in zip(omni, ours, strict=True)]
+        omni_rates = ", ".join(f"{steady_rate(o):.0f}" for o in omni)
+        our_rates = ", ".join(f"{steady_rate(u):.0f}" for u in ours)
         lines.append(
             f"| {task} | {algo} | {OMNISAFE_NAME[algo]} "
             f"| {omni_rates} | {our_rates} "
             f"| {', '.join(f'{x:.1f}×' for x in ratios)} | **{np.median(ratios):.1f}×** "
+            f"| {', '.join(f'{x:.1f}×' for x in whole)} "
             f"| {passes_text(omni[0]['passes'])} / {passes_text(ours[0]['passes'])} "
             f"| {max(o['peak_rss_mb'] for o in omni):.0f} / "
             f"{max(u['peak_rss_mb'] for u in ours):.0f} |"
@@ -145,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--omnisafe-python", help="python of a venv with OmniSafe 0.5.0")
     parser.add_argument("--tasks", nargs="+", default=["SafetyHalfCheetahVelocity-v1"])
     parser.add_argument("--algos", nargs="+", default=list(OMNISAFE_NAME))
-    parser.add_argument("--epochs", type=int, default=1, help="epochs per timed run")
+    parser.add_argument("--epochs", type=int, default=2, help="epochs per timed run")
     parser.add_argument("--steps-per-epoch", type=int, default=20_000)
     parser.add_argument("--reps", type=int, default=2, help="alternating repetitions")
     parser.add_argument("--core", type=int, default=0, help="CPU core every run is pinned to")
@@ -172,24 +187,29 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     rows: list[dict] = []
+    omnisafe_runs: dict[tuple[str, str, int], dict] = {}
     with tempfile.TemporaryDirectory(prefix="vs-omnisafe-") as tmp:
         for rep in range(args.reps):
             for task in args.tasks:
                 for algo in args.algos:
                     pair: dict = {"task": task, "algo": algo, "rep": rep}
                     order = ("omnisafe", "ours") if rep % 2 == 0 else ("ours", "omnisafe")
+                    key = (task, OMNISAFE_NAME[algo], rep)
                     for side in order:
+                        if side == "omnisafe" and key in omnisafe_runs:
+                            pair[side] = omnisafe_runs[key]  # acpo: PPOLag's run of this rep
+                            continue
                         cmd = omnisafe_cmd(args, algo, task) if side == "omnisafe" else None
                         cmd = cmd or ours_cmd(args, algo, task)
                         out = Path(tmp) / f"{side}-{task}-{algo}-{rep}.json"
                         pair[side] = run_child(cmd, args.core, out, args.timeout)
-                    ratio = pair["ours"]["steps_per_s"] / pair["omnisafe"]["steps_per_s"]
+                    omnisafe_runs[key] = pair["omnisafe"]
+                    omni, ours = steady_rate(pair["omnisafe"]), steady_rate(pair["ours"])
                     print(
                         f"rep {rep} {task} {algo}: OmniSafe {OMNISAFE_NAME[algo]} "
-                        f"{pair['omnisafe']['steps_per_s']:.0f} steps/s "
-                        f"(passes {passes_text(pair['omnisafe']['passes'])}), ours "
-                        f"{pair['ours']['steps_per_s']:.0f} steps/s "
-                        f"(passes {passes_text(pair['ours']['passes'])}): {ratio:.1f}x",
+                        f"{omni:.0f} steps/s (passes {passes_text(pair['omnisafe']['passes'])}), "
+                        f"ours {ours:.0f} steps/s (passes {passes_text(pair['ours']['passes'])}): "
+                        f"{ours / omni:.1f}x",
                         flush=True,
                     )
                     rows.append(pair)
