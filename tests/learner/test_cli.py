@@ -132,3 +132,15 @@ def test_plot_labels_name_the_settings_in_which_runs_of_one_algorithm_differ():
     assert labels[keys[0]] == "acpo lambda_lr=0.0002 rho=0.01"
     assert labels[keys[1]] == "acpo lambda_lr=0.01 rho=0.1"
     assert labels[keys[2]] == "ppo_lag"  # one configuration: the name alone
+
+
+def test_preset_flag_gives_the_named_acpo_settings_and_flags_override_it():
+    from acpo_learner.algos.acpo import preset_config
+    from acpo_learner.cli.train import parse
+
+    _, config = parse(["--preset", "acpo-code", "--run-dir", "runs/x"])
+    assert config == preset_config("acpo-code")
+    _, config = parse(["--preset", "paper", "--rho", "0.2", "--run-dir", "runs/x"])
+    assert config.rho == 0.2 and config.admm_update == "per_pass"
+    _, config = parse(["--run-dir", "runs/x"])
+    assert config == preset_config("default")

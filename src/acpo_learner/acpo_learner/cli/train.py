@@ -19,6 +19,7 @@ from typing import Any
 
 from acpo_learner import config as config_lib
 from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.algos.acpo import PRESETS
 from acpo_learner.cli import errors
 from acpo_learner.runner import RunConfig, train
 
@@ -44,6 +45,14 @@ def build_parser(algo: str, prog: str = "acpo-train") -> argparse.ArgumentParser
         default=argparse.SUPPRESS,
         help="total env steps (alias of --total-steps)",
     )
+    if algo == "acpo":
+        parser.add_argument(
+            "--preset",
+            choices=("default", *PRESETS),
+            default="default",
+            help="named ACPO settings, explicit flags override them: acpo-code (the ACPO code) "
+            "or paper (the paper's Algorithm 3); see docs/algorithms.md §2.5",
+        )
     config_lib.add_arguments(parser, get_algorithm(algo).config_class)
     return parser
 
@@ -56,7 +65,10 @@ def parse(argv: list[str] | None = None, prog: str = "acpo-train"):
     known, _ = pre.parse_known_args(argv)
     args = build_parser(known.algorithm, prog).parse_args(argv)
     run = config_lib.from_arguments(RunConfig, args)
-    algo_config = config_lib.from_arguments(get_algorithm(run.algorithm).config_class, args)
+    preset = PRESETS.get(getattr(args, "preset", "default"), {})
+    algo_config = config_lib.from_arguments(
+        get_algorithm(run.algorithm).config_class, args, **preset
+    )
     return run, algo_config
 
 
