@@ -51,9 +51,9 @@ class ACPOConfig(OnPolicyConfig):
     The defaults are this project's, chosen to keep the constraint at any budget (§2.5):
     Theorem 3's PI gains at CPPOPID's K_p = ρ = 0.1, K_i = ϱ = 0.01; the slack minimised with
     the policy (w = clip(λ + ρ L_c, 0, σ), never negative); the exact slack step (ϑ = 1,
-    ξ₀ = ξ*); σ ≡ 5 (no warm-up, nothing tied to the run's length); a 10 % margin below the
-    limit. ``preset_config('acpo-code')`` and ``preset_config('paper')`` give the published
-    variants.
+    ξ₀ = ξ*); σ ≡ 5 (no warm-up, nothing tied to the run's length); a 20 % margin below the
+    limit (the PI loop lags a rising cost by a few units). ``preset_config('acpo-code')`` and
+    ``preset_config('paper')`` give the published variants.
     """
 
     rho: float = option(0.1, "ADMM penalty rho (proportional gain on the residual)", low=0.0)
@@ -82,7 +82,7 @@ class ACPOConfig(OnPolicyConfig):
         choices=("fixed", "exact"),
     )
     cost_margin: float = option(
-        0.1,
+        0.2,
         "safety margin as a fraction of the cost limit: the slack's lower bound is "
         "margin * b, so the constraint the controller holds is J_c <= (1 - margin) b",
         low=0.0,
