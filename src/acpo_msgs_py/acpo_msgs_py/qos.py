@@ -47,3 +47,58 @@ def qos_for(key: str, reader: bool = False) -> QoSProfile:
     a subscription; only the latched policy differs, see :data:`LATCHED_READER`)."""
     profile = PROFILES[TOPICS[key].qos]
     return LATCHED_READER if reader and profile is LATCHED else profile
+
+
+#: Topics of the lock-step exchange, crossed once or twice per vector step. Their endpoints are
+#: created without rclpy's default QoS-event handlers (:func:`quiet_events`): each default
+#: handler is a waitable that every spin adds to the wait set again, which cost more than the
+#: exchange itself (``bench/RESULTS.md``). :func:`incompatible_peers` reports what those
+#: handlers would have, from the node's status timer.
+LOCKSTEP_TOPICS = ("observation", "action", "transitions")
+
+
+def quiet_events(publisher: bool):
+    """Event callbacks for a lock-step endpoint: none, not even rclpy's defaults."""
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    if publisher:
+        return PublisherEventCallbacks(use_default_callbacks=False)
+    return SubscriptionEventCallbacks(use_default_callbacks=False)
+
+
+def incompatible_peers(node, topic: str, qos: QoSProfile, publisher: bool) -> list[str]:
+    """The endpoints on ``topic`` whose QoS can never match ``qos`` (this node's publisher if
+    ``publisher``, else its subscription), as ``'<node>: <reason>'``: what rclpy's default
+    incompatible-QoS event would have logged, found by polling the graph."""
+    from rclpy.qos import QoSCompatibility, qos_check_compatible
+
+    writers = node.get_publishers_info_by_topic(topic)
+    readers = node.get_subscriptions_info_by_topic(topic)
+    # Compare like with like: this endpoint's QoS as the graph reports it (a profile built in
+    # Python leaves deadline and liveliness unset, the graph has them resolved).
+    mine = [
+        i.qos_profile
+        for i in (writers if publisher else readers)
+        if i.node_name == node.get_name() and i.node_namespace == node.get_namespace()
+    ]
+    qos = mine[0] if mine else qos
+    peers = readers if publisher else writers
+    found = []
+    for info in peers:
+        offered, requested = (qos, info.qos_profile) if publisher else (info.qos_profile, qos)
+        level, reason = qos_check_compatible(offered, requested)
+        if level == QoSCompatibility.ERROR:
+            name = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+            found.append(f"{name}: {reason.strip()}")
+    return sorted(found)
+
+
+def qos_report(node, endpoints) -> str:
+    """'' or one line naming every peer whose QoS cannot match one of ``endpoints``
+    (``(publisher or subscription, is_publisher)`` pairs of ``node``)."""
+    parts = []
+    for endpoint, publisher in endpoints:
+        peers = incompatible_peers(node, endpoint.topic_name, endpoint.qos_profile, publisher)
+        if peers:
+            parts.append(f"incompatible QoS on {endpoint.topic_name}: {'; '.join(peers)}")
+    return " | ".join(parts)

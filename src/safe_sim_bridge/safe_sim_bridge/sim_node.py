@@ -31,7 +31,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
-from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.qos import LOCKSTEP_TOPICS, qos_for, qos_report, quiet_events
 from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
@@ -126,8 +126,9 @@ class SimNode(LifecycleNode):
             keys += ["reward", "cost"]
         for key in keys:
             msg_type = codec.message_class(TOPICS[key].msg_type)
+            events = {"event_callbacks": quiet_events(True)} if key in LOCKSTEP_TOPICS else {}
             self._pubs[key] = self.create_lifecycle_publisher(
-                msg_type, TOPICS[key].name, qos_for(key)
+                msg_type, TOPICS[key].name, qos_for(key), **events
             )
         self._status_pub = self.create_publisher(
             codec.message_class(TOPICS["diagnostics"].msg_type),
@@ -140,6 +141,7 @@ class SimNode(LifecycleNode):
                 TOPICS["action"].name,
                 self._on_action,
                 qos_for("action"),
+                event_callbacks=quiet_events(False),
             ),
             self.create_subscription(
                 codec.message_class(TOPICS["policy"].msg_type),
@@ -326,6 +328,9 @@ class SimNode(LifecycleNode):
         reports = [
             publisher_report(self, sub, role) for sub, role in zip(self._subs, ROLES, strict=True)
         ]
+        lockstep = [(self._subs[0], False)]
+        lockstep += [(self._pubs[k], True) for k in LOCKSTEP_TOPICS if k in self._pubs]
+        reports.append(qos_report(self, lockstep))
         crowd = "; ".join(r for r in reports if r)
         if crowd and crowd != self._crowd:
             log.warning(crowd)

@@ -51,7 +51,7 @@ from acpo_learner.runner import (
 )
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
-from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.qos import qos_for, qos_report, quiet_events
 from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
@@ -184,6 +184,7 @@ class LearnerNode(LifecycleNode):
             TOPICS["transitions"].name,
             self._on_transitions,
             qos_for("transitions"),
+            event_callbacks=quiet_events(False),
         )
         self._worker = threading.Thread(target=self._update_loop, name="acpo-update", daemon=True)
         self._worker.start()
@@ -443,7 +444,8 @@ class LearnerNode(LifecycleNode):
         if self._sub is not None and self._sub.get_publisher_count() > self.options.num_sims:
             extra = publisher_report(self, self._sub, "sims")
             report = f"{report}; {extra}" if report else extra
-        return report
+        qos = qos_report(self, [(self._sub, False)]) if self._sub is not None else ""
+        return "; ".join(r for r in (report, qos) if r)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -37,7 +37,7 @@ from acpo_learner.config import option
 from acpo_learner.core.policy import Policy, sampling_seed
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
-from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.qos import qos_for, qos_report, quiet_events
 from acpo_msgs_py.run import run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
@@ -110,6 +110,7 @@ class PolicyExecutor(Node):
             codec.message_class(TOPICS["action"].msg_type),
             TOPICS["action"].name,
             qos_for("action"),
+            event_callbacks=quiet_events(publisher=True),
         )
         self.status_pub = self.create_publisher(
             codec.message_class(TOPICS["diagnostics"].msg_type),
@@ -121,6 +122,7 @@ class PolicyExecutor(Node):
             TOPICS["observation"].name,
             self._on_observation,
             qos_for("observation"),
+            event_callbacks=quiet_events(publisher=False),
         )
         if self.config.policy_file:
             self._serve_file(self.config.policy_file)
@@ -269,6 +271,8 @@ class PolicyExecutor(Node):
             waited = self._watch.waited(now)
             level, message = "OK", f"waiting for {waiting}"
             crowd = publisher_report(self, self.obs_sub, "sim")
+            qos = qos_report(self, [(self.obs_sub, False), (self.action_pub, True)])
+            crowd = "; ".join(r for r in (crowd, qos) if r)
             if crowd and crowd != self._crowd:
                 log.warning(crowd)
             self._crowd = crowd
