@@ -16,6 +16,7 @@ from acpo_learner.algos.trust_region import (
     flat_grad,
     flat_params,
     gaussian_fisher_vector_product,
+    kl_hessian_vector_product,
     set_flat_params_,
 )
 from acpo_learner.core.networks import GaussianActor, gaussian_kl
@@ -85,13 +86,14 @@ def _kl_of_flat(actor, obs, mean_old, log_std_old):
     return kl
 
 
-def test_fisher_vector_product_matches_the_explicit_kl_hessian():
+@pytest.mark.parametrize("product", [gaussian_fisher_vector_product, kl_hessian_vector_product])
+def test_fisher_vector_product_matches_the_explicit_kl_hessian(product):
     actor, obs = _tiny_actor()
     with torch.no_grad():
         mean_old, log_std_old = actor(obs)
         log_std_old = log_std_old.clone()
     damping = 0.1
-    fvp = gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, damping)
+    fvp = product(actor, obs, mean_old, log_std_old, damping)
     theta = flat_params(list(actor.parameters()))
     hessian = torch.autograd.functional.hessian(
         _kl_of_flat(actor, obs, mean_old, log_std_old), theta

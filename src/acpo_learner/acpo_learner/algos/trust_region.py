@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import torch
 
-from acpo_learner.core.networks import GaussianActor, gaussian_kl
+from acpo_learner.core.networks import GaussianActor, gaussian_kl, mlp_forward_saving
 
 FisherProduct = Callable[[torch.Tensor], torch.Tensor]
 
@@ -98,6 +98,7 @@ def conjugate_gradient(
 
 
 # ---------------------------------------------------------------- Fisher-vector product
+@torch.no_grad()
 def gaussian_fisher_vector_product(
     actor: GaussianActor,
     obs: torch.Tensor,
@@ -106,14 +107,63 @@ def gaussian_fisher_vector_product(
     damping: float,
 ) -> FisherProduct:
     """``v -> (∇²_θ KL_D(θ) + damping I) v`` with ``KL_D`` the mean over ``obs (N, obs_dim)`` of
-    ``KL(π_old(·|s) || π_θ(·|s))`` (summed over action dims), differentiated twice at the
-    actor's current parameters (Pearlmutter's trick: one gradient graph, one backward per
-    product).
+    ``KL(π_old(·|s) || π_θ(·|s))`` (summed over action dims), at ``θ = θ_old``: the actor's
+    current parameters must be π_old's (CPO evaluates it there), of which ``log_std_old
+    (act_dim,)`` is the log-std (``mean_old`` = μ(θ_old) is implied).
 
-    At ``θ = θ_old`` (CPO evaluates it there) this is the Fisher information of the Gaussian
-    policy: the first-order term of the KL vanishes, leaving ``Jᵀ diag(σ⁻², 2) J``. ``mean_old
-    (N, act_dim)`` and ``log_std_old (act_dim,)`` must be detached copies of π_old.
+    There the first-order term of the KL vanishes and its Hessian is the Gaussian policy's
+    Fisher information, ``F = (1/N) Σ_s J_sᵀ diag(σ⁻²) J_s`` for the mean network's Jacobian
+    ``J_s``, plus ``2 I`` on the log-stds (no cross terms). A product is one forward-mode pass
+    (``J v``) and one backward pass (``Jᵀ u``) through the tanh MLP, on activations computed
+    once: the same numbers as differentiating the KL twice (:func:`kl_hessian_vector_product`,
+    which a test compares) at about half its cost; the 15-iteration conjugate gradients of
+    CPO spend most of its update in these products.
     """
+    del mean_old
+    net = actor.mean_net
+    weights, biases = net.layer_params
+    outputs = mlp_forward_saving(weights, biases, obs)  # [x, h_1, ..., y]
+    slopes = [1.0 - h * h for h in outputs[1:-1]]  # tanh' at each hidden layer
+    params = list(actor.parameters())
+    sizes = [p.numel() for p in params]
+    position = {id(p): i for i, p in enumerate(params)}
+    at_w = [position[id(w)] for w in weights]
+    at_b = [position[id(b)] for b in biases]
+    at_std = position[id(actor.log_std)]
+    scale = torch.exp(-2.0 * log_std_old.detach()) / obs.shape[0]  # σ_old⁻² / N
+    layers = len(weights)
+
+    @torch.no_grad()
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        chunks = [c.view_as(p) for c, p in zip(v.split(sizes), params, strict=True)]
+        dw, db = [chunks[i] for i in at_w], [chunks[i] for i in at_b]
+        tangent = torch.addmm(db[0], outputs[0], dw[0])  # J v, layer by layer
+        for i in range(1, layers):
+            tangent = torch.addmm(db[i], outputs[i], dw[i]).addmm_(
+                tangent * slopes[i - 1], weights[i]
+            )
+        grad = tangent * scale
+        out: list[torch.Tensor] = [chunks[at_std] * 2.0] * len(params)
+        for i in range(layers - 1, -1, -1):  # Jᵀ (σ⁻² J v / N)
+            out[at_w[i]] = outputs[i].T @ grad
+            out[at_b[i]] = grad.sum(0)
+            if i:
+                grad = (grad @ weights[i].T) * slopes[i - 1]
+        return torch.cat([o.reshape(-1) for o in out]) + damping * v
+
+    return fvp
+
+
+def kl_hessian_vector_product(
+    actor: GaussianActor,
+    obs: torch.Tensor,
+    mean_old: torch.Tensor,
+    log_std_old: torch.Tensor,
+    damping: float,
+) -> FisherProduct:
+    """``v -> (∇²_θ KL_D(θ) + damping I) v`` at the actor's current parameters by
+    differentiating the KL twice (Pearlmutter's trick: one gradient graph, one backward per
+    product); equals :func:`gaussian_fisher_vector_product` at ``θ = θ_old``."""
     params = list(actor.parameters())
     mean, log_std = actor(obs)
     kl = gaussian_kl(mean_old.detach(), log_std_old.detach(), mean, log_std).mean()
