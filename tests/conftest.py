@@ -11,6 +11,8 @@ import os
 import random
 import tempfile
 
+import pytest
+
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"))
@@ -18,3 +20,15 @@ os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"
 # hundreds of short-lived learners, each of which would otherwise run torch.compile. The
 # compiled backend has its own tests (tests/learner/test_grad_backends.py).
 os.environ.setdefault("ACPO_GRAD_BACKEND", "hand")
+
+
+@pytest.fixture
+def context():
+    """A fresh rclpy context for one test (DDS stays on this host, see above)."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.shutdown(context=ctx)

@@ -48,14 +48,6 @@ def value(ros_node: Any, name: str) -> Any:
     return list(got) if isinstance(got, list | tuple) or hasattr(got, "tolist") else got
 
 
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def test_committed_files_are_what_the_generator_renders() -> None:
     """Byte-equal to ``render()`` now (regenerate with ``--write``), and config/ holds no
     other parameter file."""

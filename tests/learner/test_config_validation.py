@@ -14,8 +14,6 @@ import typing
 from pathlib import Path
 
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -100,14 +98,6 @@ def test_a_nan_metadata_value_in_a_checkpoint_config_is_refused():
     values["seed"] = math.nan  # an int field holding a float NaN (a hand-edited run.json)
     with pytest.raises(ConfigError, match=r"^seed=nan is not a finite number$"):
         config_lib.from_dict(RunConfig, values)
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
 
 
 def test_ros_parameters_refuse_non_finite_values(context):

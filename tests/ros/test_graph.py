@@ -13,7 +13,6 @@ import itertools
 import numpy as np
 import pytest
 import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
@@ -38,14 +37,6 @@ def small_config(**overrides) -> ACPOConfig:
 def run_config(run_dir, **overrides) -> RunConfig:
     values = {"task": TASK, "num_envs": 4, "seed": 3, "progress": False, "tensorboard": False}
     return RunConfig(run_dir=str(run_dir), **{**values, **overrides})
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
 
 
 def without_ros_counters(record: dict) -> dict:

@@ -15,7 +15,6 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from test_graph import assert_same_run, run_config, small_config
@@ -83,14 +82,6 @@ class Forger:
         for key, name, forged in forgeries:
             self.pubs[key].publish(forged)
             self.sent.append(name)
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
 
 
 def _spin_in_thread(node, ctx):

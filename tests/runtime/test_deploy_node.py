@@ -29,14 +29,6 @@ from acpo_runtime.deploy_node import DeployNode
 WAIT_S = 30.0  # generous: the machine may be loaded; the waits end as soon as they can
 
 
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 class Probe:
     """The robot's side: publishes observations, records actions and the node's statuses."""
 

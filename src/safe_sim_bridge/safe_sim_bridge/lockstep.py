@@ -713,6 +713,22 @@ class Watchdog:
         return True
 
 
+def status_line(
+    waiting: str, waited: float, peer_timeout: float, crowd: str, mismatch: str, watching: bool
+) -> tuple[str, str]:
+    """A node's ``/diagnostics`` level and message: OK with what it waits for, WARN once it has
+    waited ``peer_timeout`` (0: never; only while ``watching``) or with a ``crowd`` report
+    (second publishers, incompatible QoS), ERROR with a settings ``mismatch``."""
+    level, message = "OK", f"waiting for {waiting}"
+    if watching and peer_timeout and waited >= peer_timeout:
+        level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
+    if crowd:
+        level, message = "WARN", f"{message}; {crowd}"
+    if mismatch:
+        level, message = "ERROR", mismatch
+    return level, message
+
+
 def publisher_report(node: Any, subscription: Any, role: str) -> str:
     """'' if at most one node publishes on ``subscription``'s topic (the contract), else who
     does (``node``, ``subscription``: an rclpy node and one of its subscriptions)."""

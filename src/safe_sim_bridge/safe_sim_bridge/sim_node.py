@@ -44,6 +44,7 @@ from safe_sim_bridge.lockstep import (
     Watchdog,
     option,
     publisher_report,
+    status_line,
 )
 
 
@@ -324,7 +325,6 @@ class SimNode(LifecycleNode):
         sim, log = self.sim, self.get_logger()
         waiting = self._waiting_for()
         waited = self._watch.waited(now)
-        level, message = "OK", f"waiting for {waiting}"
         reports = [
             publisher_report(self, sub, role) for sub, role in zip(self._subs, ROLES, strict=True)
         ]
@@ -337,12 +337,9 @@ class SimNode(LifecycleNode):
         self._crowd = crowd
         if self.active and self._watch.overdue(now):
             log.warning(f"waited {waited:.1f} s for {waiting}")
-        if self.active and self.options.peer_timeout and waited >= self.options.peer_timeout:
-            level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
-        if crowd:
-            level, message = "WARN", f"{message}; {crowd}"
-        if self.mismatch:
-            level, message = "ERROR", self.mismatch
+        level, message = status_line(
+            waiting, waited, self.options.peer_timeout, crowd, self.mismatch, self.active
+        )
         values = {
             "incarnation": f"{sim.node:x}",
             "epoch": str(sim.version),

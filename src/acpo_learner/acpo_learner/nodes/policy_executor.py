@@ -48,6 +48,7 @@ from safe_sim_bridge.lockstep import (
     new_incarnation,
     publisher_report,
     read_settings,
+    status_line,
 )
 
 
@@ -269,7 +270,6 @@ class PolicyExecutor(Node):
             else:
                 waiting = "an observation from the sim"
             waited = self._watch.waited(now)
-            level, message = "OK", f"waiting for {waiting}"
             crowd = publisher_report(self, self.obs_sub, "sim")
             qos = qos_report(self, [(self.obs_sub, False), (self.action_pub, True)])
             crowd = "; ".join(r for r in (crowd, qos) if r)
@@ -278,12 +278,9 @@ class PolicyExecutor(Node):
             self._crowd = crowd
             if self._watch.overdue(now):
                 log.warning(f"waited {waited:.1f} s for {waiting}")
-            if self.config.peer_timeout and waited >= self.config.peer_timeout:
-                level, message = "WARN", f"waited {waited:.1f} s for {waiting}"
-            if crowd:
-                level, message = "WARN", f"{message}; {crowd}"
-            if self.mismatch:
-                level, message = "ERROR", self.mismatch
+            level, message = status_line(
+                waiting, waited, self.config.peer_timeout, crowd, self.mismatch, True
+            )
             values = {
                 "incarnation": f"{self.node:x}",
                 "version": str(self.version),
