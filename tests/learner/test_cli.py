@@ -144,3 +144,19 @@ def test_preset_flag_gives_the_named_acpo_settings_and_flags_override_it():
     assert config.rho == 0.2 and config.admm_update == "per_pass"
     _, config = parse(["--run-dir", "runs/x"])
     assert config == preset_config("default")
+
+
+def test_plot_groups_runs_that_differ_only_in_how_they_were_computed(tmp_path):
+    """grad_backend / torch_threads change float rounding, not the configuration."""
+    for name, extra in (("a", {}), ("b", {"grad_backend": "hand"}), ("c", {"torch_threads": 2})):
+        run = tmp_path / name
+        run.mkdir()
+        config = {"cost_limit": [25.0], "rho": 0.1, **extra}
+        meta = {"algorithm": "acpo", "run": {"task": "T"}, "algorithm_config": config}
+        (run / "run.json").write_text(json.dumps(meta))
+        record = {"epoch": 1, "train/env_steps": 10, "episode/return": 1.0, "episode/cost": 2.0}
+        (run / "metrics.jsonl").write_text(json.dumps(record) + "\n")
+    groups, _ = plot.load_groups(
+        [str(tmp_path / n) for n in "abc"], "episode/return", "episode/cost"
+    )
+    assert len(groups) == 1 and len(next(iter(groups.values()))) == 3

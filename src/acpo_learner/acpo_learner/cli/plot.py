@@ -23,6 +23,9 @@ from acpo_learner.cli import errors
 from acpo_learner.runner import RunDirError, read_metrics
 
 GroupKey = tuple[str, str, tuple[tuple[str, str], ...]]  # (algorithm, task, config items)
+#: Settings that change how a run is computed, not what it learns (float rounding at most):
+#: runs differing only in these are one configuration.
+EXECUTION_FIELDS = frozenset({"grad_backend", "torch_threads"})
 
 
 def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
@@ -36,7 +39,9 @@ def load_groups(run_dirs: list[str], metric_return: str, metric_cost: str):
             meta = json.loads(meta_path.read_text())
             task = meta["run"]["task"]
             config = meta["algorithm_config"]
-            items = tuple(sorted((k, json.dumps(v)) for k, v in config.items()))
+            items = tuple(
+                sorted((k, json.dumps(v)) for k, v in config.items() if k not in EXECUTION_FIELDS)
+            )
             key = (meta["algorithm"], task, items)
             limit = float(config["cost_limit"][0])
         except (KeyError, TypeError, ValueError, IndexError) as err:
