@@ -9,7 +9,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, String
 
 from acpo_msgs_py.qos import STREAM, incompatible_peers, qos_report, quiet_events
 
@@ -75,3 +75,55 @@ def test_the_subscription_side_names_an_incompatible_publisher(node):
     _wait_for(lambda: len(node.get_publishers_info_by_topic(sub.topic_name)) == 1, "the publisher")
     peers = incompatible_peers(node, sub.topic_name, sub.qos_profile, publisher=False)
     assert len(peers) == 1 and "best effort publisher" in peers[0].lower()
+
+
+_WRITER = """
+import rclpy, sys
+from std_msgs.msg import String
+from acpo_msgs_py.qos import qos_for
+rclpy.init()
+node = rclpy.create_node("dying_learner", namespace="/acpo_qos_test")
+node.create_publisher(String, "learner/policy", qos_for("policy")).publish(String(data="v1"))
+print("up", flush=True)
+while True:
+    rclpy.spin_once(node, timeout_sec=1.0)
+"""
+
+
+def test_a_killed_policy_writer_loses_liveliness_long_before_it_leaves_the_graph(node):
+    """Why the policy profile carries a liveliness lease: after ``kill -9`` the writer stays in
+    the graph for Fast DDS's participant lease (~20 s), but is reported not alive after
+    ``POLICY_LEASE_S``: the sim node follows a restarted learner on that (docs/protocol.md)."""
+    import subprocess
+    import sys
+
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.executors import SingleThreadedExecutor
+
+    from acpo_msgs_py.qos import POLICY_LEASE_S, qos_for
+
+    alive: list[int] = []
+    got: list[str] = []
+    sub = node.create_subscription(
+        String,
+        "learner/policy",
+        lambda m: got.append(m.data),
+        qos_for("policy", reader=True),
+        event_callbacks=SubscriptionEventCallbacks(
+            liveliness=lambda i: alive.append(i.alive_count)
+        ),
+    )
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    writer = subprocess.Popen([sys.executable, "-c", _WRITER], stdout=subprocess.PIPE, text=True)
+    try:
+        spin = lambda: executor.spin_once(timeout_sec=0.05)  # noqa: E731
+        _wait_for(lambda: spin() or (got == ["v1"] and alive[-1:] == [1]), "the writer, alive")
+    finally:
+        writer.kill()
+        writer.wait()
+    _wait_for(lambda: spin() or alive[-1] == 0, "the killed writer's liveliness to lapse",
+              timeout=10 * POLICY_LEASE_S)  # fmt: skip
+    # The graph still lists it (its participant's lease is ~20 s): the publisher count alone
+    # would keep a restarted learner waiting that long.
+    assert sub.get_publisher_count() == 1

@@ -125,7 +125,11 @@ def test_kill_the_learner_during_its_update(graph, offline):
     print(f"\nlearner killed in its update: moving again "
           f"{_moving_again(graph, 'learner', mark):.1f} s after its restart")  # fmt: skip
     _finish_and_compare(graph, offline)
-    assert "learner restarted (" in graph.text("sim")[mark:], graph.tails()
+    # Killed before its checkpoint, the learner resumes a version the sim ran ("restarted");
+    # killed after it (a short update on a loaded machine), it announces the next one and is
+    # followed once the dead writer's liveliness lapses ("replaced"). Both are recoveries.
+    recovered = graph.text("sim")[mark:]
+    assert "learner restarted (" in recovered or "learner replaced (" in recovered, graph.tails()
 
 
 @pytest.mark.parametrize("node", ["sim", "executor", "learner"])

@@ -2,22 +2,47 @@
 
 Every publisher is RELIABLE (a reliable publisher also serves best-effort monitors, such as
 ``ros2 topic echo --qos-reliability best_effort``). The policy is latched: RELIABLE +
-TRANSIENT_LOCAL + depth 1 on both sides, so a late-joining executor gets the newest policy.
+TRANSIENT_LOCAL + depth 1 on both sides, so a late-joining executor gets the newest policy,
+with AUTOMATIC liveliness and a short lease (:data:`POLICY_LEASE_S`), so that a sim learns
+within seconds that a killed learner's writer is gone (docs/protocol.md, "Which policy").
 """
 
 from __future__ import annotations
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    LivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
 
 from acpo_msgs_py.topics import TOPICS
 
 
+#: Liveliness lease of the policy's writer, in seconds. A killed process's writer stays in the
+#: ROS graph until Fast DDS's participant lease runs out (~20 s), but its liveliness is lost
+#: after this lease (measured: 1.5 s after ``kill -9``), which is what lets a sim take a
+#: restarted learner's policy at once instead of waiting out the old writer (the sim node's
+#: liveliness callback). A reader requesting this lease matches only writers offering it or
+#: shorter: ``ros2 topic echo`` (infinite request) still matches the learner.
+POLICY_LEASE_S = 2.0
+
+
 def _reliable(depth: int, latched: bool = False) -> QoSProfile:
+    extra = {}
+    if latched:
+        extra = {
+            "liveliness": LivelinessPolicy.AUTOMATIC,
+            "liveliness_lease_duration": Duration(seconds=POLICY_LEASE_S),
+        }
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=depth,
         reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+        **extra,
     )
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from acpo_msgs_py import codec, params
@@ -107,6 +108,7 @@ class SimNode(LifecycleNode):
         self._crowd = ""  # the last second-publisher report
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
+        self._alive_policy_writers: int | None = None  # from the policy's liveliness events
         self._timers: list[Any] = []
         self._status_pub = None
         self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
@@ -149,6 +151,7 @@ class SimNode(LifecycleNode):
                 TOPICS["policy"].name,
                 self._on_policy,
                 qos_for("policy", reader=True),
+                event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_policy_liveliness),
             ),
         ]
         # One timer: re-sends (an executor that joins late, a lost message must not stall the
@@ -220,7 +223,14 @@ class SimNode(LifecycleNode):
             return
         self._offer(offered)
 
+    def _on_policy_liveliness(self, info: Any) -> None:
+        self._alive_policy_writers = info.alive_count
+
     def _sole_policy_publisher(self) -> bool:
+        """At most one live writer on the policy topic. Liveliness (lease ``POLICY_LEASE_S``)
+        says a killed learner's writer is gone within seconds; the graph keeps it ~20 s."""
+        if self._alive_policy_writers is not None:
+            return self._alive_policy_writers <= 1
         return self._subs[1].get_publisher_count() <= 1
 
     def _offer(self, offered: Announcement) -> None:
