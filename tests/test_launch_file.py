@@ -19,16 +19,26 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "src"
 LAUNCH = SRC / "acpo_learner" / "launch" / "train.launch.py"
-PARAMS = SRC / "acpo_learner" / "config" / "train.yaml"
+CONFIG = SRC / "acpo_learner" / "config"
+PARAMS = CONFIG / "acpo.yaml"
 WORKFLOW = REPO / ".github" / "workflows" / "jazzy.yml"
-#: launch file node role -> (package, executable, node name, train.yaml key)
+#: launch file node role -> (package, executable, node name, params-file key)
 ROLES = {
     "learner": ("acpo_learner", "learner_node", "acpo_learner", "/**/acpo_learner"),
     "sim": ("safe_sim_bridge", "sim_node", "sim_node", "/**/sim_node"),
     "executor": ("acpo_learner", "policy_executor", "policy_executor", "/**/policy_executor"),
 }
 PACKAGES = ("acpo_msgs_py", "safe_sim_bridge", "acpo_learner")
-ARGUMENTS = ("namespace", "num_sims", "params_file", "task", "num_envs", "seed", "run_dir")
+ARGUMENTS = (
+    "namespace",
+    "num_sims",
+    "algorithm",
+    "params_file",
+    "task",
+    "num_envs",
+    "seed",
+    "run_dir",
+)
 
 
 def tree() -> ast.Module:
@@ -97,14 +107,12 @@ def test_declares_the_documented_arguments() -> None:
     assert set(ARGUMENTS) <= set(declared)
     assert declared["namespace"] == "/acpo"
     assert declared["num_sims"] == "1"
-    for name in ("task", "num_envs", "seed", "run_dir"):
+    for name in ("task", "num_envs", "seed", "run_dir", "algorithm", "params_file"):
         assert declared[name] == "", f"{name}: empty default keeps the params_file value"
-    source = LAUNCH.read_text()
-    assert 'FindPackageShare("acpo_learner"), "config", "train.yaml"' in source
 
 
 def test_overrides_name_parameters_of_the_nodes_that_get_them() -> None:
-    """The launch file's OVERRIDES table: each argument goes to nodes whose train.yaml section
+    """The launch file's OVERRIDES table: each argument goes to nodes whose params-file section
     has that parameter, and a shared value goes to every node that has it (so they agree)."""
     (assign,) = [
         n
@@ -138,6 +146,13 @@ def load_with_stub_launch(monkeypatch):
         def perform(self, context):
             return context[self.name]
 
+    class FindPackageShare:  # the source tree's acpo_learner stands in for the install
+        def __init__(self, package):
+            assert package == "acpo_learner"
+
+        def perform(self, context):
+            return str(CONFIG.parent)
+
     stubs = {
         "launch": {"LaunchContext": dict, "LaunchDescription": Recorded},
         "launch.actions": {
@@ -145,10 +160,9 @@ def load_with_stub_launch(monkeypatch):
         },
         "launch.substitutions": {
             "LaunchConfiguration": LaunchConfiguration,
-            "PathJoinSubstitution": Recorded,
         },
         "launch_ros.actions": {"Node": Recorded},
-        "launch_ros.substitutions": {"FindPackageShare": Recorded},
+        "launch_ros.substitutions": {"FindPackageShare": FindPackageShare},
     }
     for name, attrs in {"launch_ros": {}, **stubs}.items():
         module = types.ModuleType(name)
@@ -163,7 +177,7 @@ def load_with_stub_launch(monkeypatch):
 def graph(monkeypatch, **arguments) -> list:
     module = load_with_stub_launch(monkeypatch)
     context = {name: "" for name in module.OVERRIDES}
-    context.update(namespace="/acpo", num_sims="1", params_file=str(PARAMS))
+    context.update(namespace="/acpo", num_sims="1", algorithm="", params_file="")
     context.update({k: str(v) for k, v in arguments.items()})
     return module._graph(context)
 
@@ -202,6 +216,25 @@ def test_several_sims_feed_one_learner_over_remapped_topics(monkeypatch) -> None
         assert dict(executor["remappings"])["learner/policy"] == "/acpo/learner/policy"
     with pytest.raises(ValueError, match="multiples"):
         graph(monkeypatch, num_sims=3, num_envs=8)
+
+
+@pytest.mark.parametrize("algorithm", ["", "acpo", "cpo", "ppo_lag"])
+def test_algorithm_picks_its_own_parameter_file(monkeypatch, algorithm) -> None:
+    """``algorithm:=cpo`` loads config/cpo.yaml, whose learner section is CPO's defaults (not
+    ACPO's update_iters 40 or critic_lr 3e-4); no argument is ACPO's file."""
+    nodes = [n.kwargs for n in graph(monkeypatch, algorithm=algorithm)]
+    expected = CONFIG / f"{algorithm or 'acpo'}.yaml"
+    for node in nodes:
+        assert node["parameters"][0] == str(expected)
+    learner = yaml.safe_load(expected.read_text())["/**/acpo_learner"]["ros__parameters"]
+    assert learner["algorithm"] == (algorithm or "acpo")
+
+
+def test_an_algorithm_that_contradicts_the_params_file_is_refused(monkeypatch) -> None:
+    with pytest.raises(ValueError, match="configures acpo"):
+        graph(monkeypatch, algorithm="cpo", params_file=str(PARAMS))
+    nodes = graph(monkeypatch, algorithm="cpo", params_file=str(CONFIG / "cpo.yaml"))
+    assert nodes[0].kwargs["parameters"][0] == str(CONFIG / "cpo.yaml")
 
 
 # --------------------------------------------------------------------------------------------

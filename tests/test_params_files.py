@@ -9,6 +9,7 @@ Nodes are built in-process with ``autostart`` false, one ``Context`` per test.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +20,9 @@ from rclpy.context import Context
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.parameter import Parameter
 
+from acpo_learner import config as config_lib
 from acpo_learner import params_files
-from acpo_learner.algos import ACPOConfig
+from acpo_learner.algos import get_algorithm
 from acpo_learner.nodes.learner_node import LearnerNode
 from acpo_learner.nodes.policy_executor import PolicyExecutor
 from acpo_learner.nodes.stack import node_parameters
@@ -33,7 +35,11 @@ NODES = {"sim": SimNode, "learner": LearnerNode, "executor": PolicyExecutor}
 BUILTIN = {"use_sim_time", "start_type_description_service"}
 
 
-def section(node: str, file: str = "train.yaml") -> dict[str, Any]:
+#: One generated file per algorithm (``config/<algorithm>.yaml``).
+FILES = sorted(params_files.files())
+
+
+def section(node: str, file: str = "acpo.yaml") -> dict[str, Any]:
     """The committed ``ros__parameters`` of ``node`` in ``file``."""
     document = yaml.safe_load((CONFIG / file).read_text())
     return document[params_files.NODE_KEYS[node]]["ros__parameters"]
@@ -64,49 +70,93 @@ def test_committed_files_are_what_the_generator_renders() -> None:
 def test_check_flags_a_stale_file(tmp_path: Path) -> None:
     assert params_files.main(["--write", "--dir", str(tmp_path)]) == 0
     assert params_files.main(["--check", "--dir", str(tmp_path)]) == 0
-    path = tmp_path / "train.yaml"
-    path.write_text(path.read_text().replace("num_envs: 8", "num_envs: 4"))
+    path = tmp_path / "cpo.yaml"
+    path.write_text(path.read_text().replace("update_iters: 10", "update_iters: 40"))
     assert params_files.main(["--check", "--dir", str(tmp_path)]) == 1
+    path.unlink()  # a missing file is stale
+    assert params_files.main(["--check", "--dir", str(tmp_path)]) == 1
+    assert params_files.main(["--write", "--dir", str(tmp_path)]) == 0
+    (tmp_path / "train.yaml").write_text("{}\n")  # a file no algorithm renders any more
+    assert params_files.main(["--check", "--dir", str(tmp_path)]) == 1
+
+
+@pytest.mark.parametrize("file", FILES)
+def test_each_algorithm_has_the_same_defaults_in_cli_yaml_and_node(file: str, context) -> None:
+    """``config/<algorithm>.yaml``'s learner section, ``acpo-train --algo <algorithm>`` with no
+    other flag, and the learner node's declared defaults are the same algorithm config: a
+    field of the same name (update_iters, batch_size, critic_lr, target_kl, ...) is never
+    another algorithm's."""
+    from acpo_learner.cli.train import parse
+
+    algorithm = params_files.files()[file]
+    committed = section("learner", file)
+    assert committed["algorithm"] == algorithm
+    run, algo_config = parse(["--algo", algorithm])
+    cli = {**config_lib.to_dict(run), **config_lib.to_dict(algo_config)}
+    ros_node = build(
+        "learner",
+        context,
+        parameter_overrides=[
+            Parameter("autostart", value=False),
+            Parameter("algorithm", value=algorithm),
+        ],
+    )
+    try:
+        for field in dataclasses.fields(type(algo_config)):
+            expected = cli[field.name]
+            expected = list(expected) if isinstance(expected, tuple) else expected
+            assert committed[field.name] == expected, (algorithm, field.name)
+            assert value(ros_node, field.name) == expected, (algorithm, field.name)
+    finally:
+        ros_node.destroy_node()
 
 
 def test_sections_parse_with_namespace_wildcard_keys() -> None:
     """Every section is ``/**/<node name>: {ros__parameters: {...}}`` (a bare node name would
     not match a node in /acpo, docs/ros2.md §2.4)."""
-    for name, nodes in params_files.FILES.items():
+    for name in FILES:
         document = yaml.safe_load((CONFIG / name).read_text())
-        assert list(document) == [params_files.NODE_KEYS[n] for n in nodes]
+        assert list(document) == [params_files.NODE_KEYS[n] for n in params_files.NODES]
         for key in document:
             assert key.startswith("/**/")
             assert list(document[key]) == ["ros__parameters"]
             assert document[key]["ros__parameters"]
 
 
-def test_shared_values_agree_as_the_stack_sets_them() -> None:
+@pytest.mark.parametrize("file", FILES)
+def test_shared_values_agree_as_the_stack_sets_them(file: str) -> None:
     """task, num_envs, seed, clip_actions and steps_per_epoch: equal across the nodes and
     equal to ``stack.node_parameters()`` for the default run; the sim is sim 0, the only one a
     learner trains from."""
-    sim, learner, executor = section("sim"), section("learner"), section("executor")
+    sim, learner, executor = (section(n, file) for n in ("sim", "learner", "executor"))
     for key in ("task", "num_envs", "seed"):
         assert sim[key] == learner[key], key
     assert sim["steps_per_epoch"] == learner["steps_per_epoch"] == executor["steps_per_epoch"]
     assert sim["sim_id"] == 0
     assert executor["deterministic"] is False
+    algorithm = params_files.files()[file]
+    config_class = get_algorithm(algorithm).config_class
     stack = {
         node: {p.name: p.value for p in parameters}
-        for node, parameters in node_parameters(RunConfig(), ACPOConfig()).items()
+        for node, parameters in node_parameters(
+            RunConfig(algorithm=algorithm), config_class()
+        ).items()
     }
     for node, values in stack.items():
-        committed = section(node)
+        committed = section(node, file)
         for key, expected in values.items():
             expected = list(expected) if isinstance(expected, tuple) else expected
             assert committed[key] == expected, (node, key)
 
 
+@pytest.mark.parametrize("file", FILES)
 @pytest.mark.parametrize("node", list(NODES))
-def test_every_key_is_a_declared_parameter_of_its_node(node: str, context: Context) -> None:
+def test_every_key_is_a_declared_parameter_of_its_node(
+    node: str, file: str, context: Context
+) -> None:
     """The section names exactly the node's own parameters, and every value loads through
     ``parameter_overrides`` with its declared type (no InvalidParameterTypeException)."""
-    values = section(node)
+    values = section(node, file)
     overrides = [Parameter(k, value=v) for k, v in values.items() if k != "autostart"]
     if "autostart" in values:
         overrides.append(Parameter("autostart", value=False))
@@ -124,17 +174,18 @@ def test_every_key_is_a_declared_parameter_of_its_node(node: str, context: Conte
 
 @pytest.mark.parametrize("namespace", ["/acpo", "/acpo/sim_1"])
 def test_params_file_loads_through_rcl_in_a_namespace(namespace: str) -> None:
-    """``--ros-args --params-file config/train.yaml``, parsed by rcl's YAML parser as on a
-    Jazzy install: each node in ``namespace`` gets its section's values with their types."""
+    """``--ros-args --params-file config/cpo.yaml``, parsed by rcl's YAML parser as on a
+    Jazzy install: each node in ``namespace`` gets its section's values with their types
+    (CPO's file: its learner declares CPO's config, not ACPO's)."""
     ctx = Context()
-    args = ["--ros-args", "--params-file", str(CONFIG / "train.yaml"), "-p", "autostart:=false"]
+    args = ["--ros-args", "--params-file", str(CONFIG / "cpo.yaml"), "-p", "autostart:=false"]
     rclpy.init(args=args, context=ctx)
     try:
         for node in NODES:
             ros_node = build(node, ctx, namespace=namespace)
             try:
                 assert ros_node.get_fully_qualified_name().startswith(namespace + "/")
-                for key, expected in section(node).items():
+                for key, expected in section(node, "cpo.yaml").items():
                     if key != "autostart":
                         assert value(ros_node, key) == expected, (node, key)
                 if node != "executor":

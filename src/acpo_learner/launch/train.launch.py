@@ -2,13 +2,17 @@
 
 Starts the learner (``learner_node``, node ``acpo_learner``) and, for each sim, a ``sim_node``
 (safe_sim_bridge) + ``policy_executor`` pair. Parameters come from ``params_file`` (default: the
-installed ``config/train.yaml``, generated from the config defaults); the launch arguments
-below override it, each for every node that shares that value (task, num_envs and seed for the
+installed ``config/<algorithm>.yaml``, generated from that algorithm's defaults); the launch
+arguments below override it, each for every node that shares that value (task, num_envs and seed for the
 sim and the learner; steps_per_epoch for all three), so the nodes always agree.
 
 Arguments (an empty value keeps what ``params_file`` says):
   namespace        namespace of the graph (default /acpo)
   num_sims         number of independent training graphs (default 1, see below)
+  algorithm        acpo (default), ppo, ppo_lag, cppo_pid, p3o, focops or cpo: picks
+                   ``config/<algorithm>.yaml``; with ``params_file`` it must name the
+                   algorithm that file configures (an error otherwise: the file's values are
+                   that algorithm's defaults)
   params_file      parameter YAML (keys ``/**/sim_node``, ``/**/acpo_learner``,
                    ``/**/policy_executor``)
   task, num_envs, seed, run_dir, steps_per_epoch, total_steps
@@ -29,7 +33,7 @@ from __future__ import annotations
 import yaml
 from launch import LaunchContext, LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
@@ -60,6 +64,23 @@ def _learner_parameters(params_file: str) -> dict:
     return values
 
 
+def _params_file(context: LaunchContext) -> str:
+    """``params_file``, or the installed ``config/<algorithm>.yaml``; refuses an ``algorithm``
+    that contradicts the file (its algorithm fields would be another algorithm's defaults)."""
+    algorithm = _argument(context, "algorithm")
+    params_file = _argument(context, "params_file")
+    if not params_file:
+        share = FindPackageShare("acpo_learner").perform(context)
+        return f"{share}/config/{algorithm or 'acpo'}.yaml"
+    configured = _learner_parameters(params_file).get("algorithm", "acpo")
+    if algorithm and algorithm != configured:
+        raise ValueError(
+            f"algorithm:={algorithm}, but {params_file} configures {configured}: use "
+            f"config/{algorithm}.yaml (or a copy of it) as params_file"
+        )
+    return params_file
+
+
 def _parameters(params_file: str, overrides: dict) -> list:
     """The node's ``parameters``: the file, then the launch-argument overrides (if any)."""
     return [params_file, overrides] if overrides else [params_file]
@@ -72,7 +93,7 @@ def _graph(context: LaunchContext) -> list:
     num_sims = int(_argument(context, "num_sims"))
     if num_sims < 1:
         raise ValueError(f"num_sims must be at least 1, got {num_sims}")
-    params_file = _argument(context, "params_file")
+    params_file = _params_file(context)
     given = {}
     for name in OVERRIDES:
         text = _argument(context, name)
@@ -148,9 +169,6 @@ def _graph(context: LaunchContext) -> list:
 
 
 def generate_launch_description() -> LaunchDescription:
-    default_params = PathJoinSubstitution(
-        [FindPackageShare("acpo_learner"), "config", "train.yaml"]
-    )
     arguments = [
         DeclareLaunchArgument("namespace", default_value="/acpo", description="graph namespace"),
         DeclareLaunchArgument(
@@ -159,7 +177,14 @@ def generate_launch_description() -> LaunchDescription:
             description="sims feeding the learner; > 1: sim/executor pairs in <namespace>/sim_<i>",
         ),
         DeclareLaunchArgument(
-            "params_file", default_value=default_params, description="parameter YAML"
+            "algorithm",
+            default_value="",
+            description="algorithm (default acpo): loads config/<algorithm>.yaml",
+        ),
+        DeclareLaunchArgument(
+            "params_file",
+            default_value="",
+            description="parameter YAML (default: the installed config/<algorithm>.yaml)",
         ),
         DeclareLaunchArgument("task", default_value="", description="task id (sim + learner)"),
         DeclareLaunchArgument("num_envs", default_value="", description="envs per sim"),
