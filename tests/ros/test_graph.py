@@ -365,3 +365,57 @@ def test_two_sims_feed_one_learner(tmp_path, context):
         learner.close()
         for node in nodes:
             node.destroy_node()
+
+
+def test_learner_cleanup_then_configure_again_trains_to_the_end(tmp_path, context):
+    """Lifecycle the ROS way (issue 14): configure → activate → deactivate → cleanup →
+    configure → activate trains to the end, with the offline runner's metrics and tensors,
+    and cleanup leaves none of the learner's entities behind (none doubled after configure)."""
+    from rclpy.parameter import Parameter
+
+    from safe_sim_bridge.sim_node import SimNode
+
+    cfg = small_config(total_steps=2400)
+    offline = train(run_config(tmp_path / "offline"), cfg)
+    overrides = node_parameters(run_config(tmp_path / "graph"), cfg)
+    manual = [p for p in overrides["learner"] if p.name != "autostart"]
+    manual.append(Parameter("autostart", value=False))
+    kwargs = {"namespace": "/lc", "context": context}
+    learner = LearnerNode(parameter_overrides=manual, **kwargs)
+    nodes = [
+        learner,
+        PolicyExecutor(parameter_overrides=overrides["executor"], **kwargs),
+        SimNode(parameter_overrides=overrides["sim"], **kwargs),
+    ]
+    executor = SingleThreadedExecutor(context=context)
+    for node in nodes:
+        executor.add_node(node)
+
+    def endpoints() -> tuple[int, int]:
+        info = learner.get_publisher_names_and_types_by_node(learner.get_name(), "/lc")
+        subs = learner.get_subscriber_names_and_types_by_node(learner.get_name(), "/lc")
+        return len([n for n, _ in info if n.startswith("/lc/")]), len(subs)
+
+    try:
+        assert learner.session is None
+        bare = endpoints()  # the lifecycle node's own (transition_event)
+        learner.trigger_configure()
+        learner.trigger_activate()
+        configured = endpoints()
+        assert configured == (bare[0] + 2, bare[1] + 1)  # policy, metrics; transitions
+        assert _spin_until(executor, lambda: len(learner.records) >= 1, 120)
+        learner.trigger_deactivate()
+        learner.trigger_cleanup()
+        assert learner.session is None
+        assert _spin_until(executor, lambda: endpoints() == bare, 20), endpoints()
+        learner.trigger_configure()
+        learner.trigger_activate()
+        assert _spin_until(executor, lambda: endpoints() == configured, 20), endpoints()
+        assert _spin_until(executor, lambda: learner.done.done(), 240), learner.records
+    finally:
+        learner.close()
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+    got = read_metrics(tmp_path / "graph")
+    assert_same_run(offline, got, tmp_path / "offline", tmp_path / "graph")

@@ -201,6 +201,7 @@ class SimNode(LifecycleNode):
         if self._status_pub is not None:
             self.destroy_publisher(self._status_pub)
         self._subs, self._pubs, self._timers, self._status_pub = [], {}, [], None
+        self._alive_policy_writers = None
         if self.sim is not None:
             self.sim.close()
             self.sim = None

@@ -8,7 +8,9 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
   :class:`LearnerNodeOptions`;
 * **configure** builds the algorithm (resuming if asked); **activate** publishes the current
   policy, latched on ``learner/policy`` (version = epoch); **deactivate** pauses training and
-  checkpoints (chunks keep being assembled); **cleanup**/**shutdown** checkpoint and close;
+  checkpoints (chunks keep being assembled); **cleanup**/**shutdown** checkpoint, close and
+  destroy what configure created; configure after a cleanup resumes the run directory from its
+  newest checkpoint as a new incarnation (the sims restart the epoch from its boundary);
 * every policy it publishes carries its incarnation (random, new at each start) and the
   shared settings (task, num_envs, num_sims, seed, steps_per_epoch) that sim and executor check;
 * ``sim/transitions`` chunks are checked (decoding, sim id, learner incarnation, policy version
@@ -45,6 +47,7 @@ from acpo_learner.core.buffer import Transition
 from acpo_learner.runner import (
     RunConfig,
     TrainingSession,
+    checkpoint_dirs,
     epoch_timing,
     progress_fields,
     task_spec,
@@ -144,14 +147,21 @@ class LearnerNode(LifecycleNode):
         self._worker: threading.Thread | None = None
         self._pubs: dict[str, Any] = {}
         self._sub = None
+        self._timer = None
+        self._cleaned_up = False  # configure after a cleanup continues this process's run
         # A failed configure leaves the node unconfigured (and says why in the log).
         if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
             self.trigger_activate()
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        again = {}
+        if self._cleaned_up:  # the run directory is this process's own: continue it
+            self._reset_for_configure()
+            run_dir = self.get_parameter("run_dir").value
+            again = {"resume": True} if checkpoint_dirs(run_dir) else {"overwrite": True}
         try:
-            run = params.read(self, RunConfig, progress=False, clip_actions=True)
+            run = params.read(self, RunConfig, progress=False, clip_actions=True, **again)
             algo_config = params.read(self, get_algorithm(run.algorithm).config_class)
             self.spec = task_spec(run.task)
             self.session = TrainingSession(run, algo_config, self.spec)
@@ -190,7 +200,8 @@ class LearnerNode(LifecycleNode):
         self._worker.start()
         algo = self.session.algo
         self.get_logger().info(
-            f"configured {run.algorithm} on {run.task} (epoch {algo.epoch}/"
+            f"configured {run.algorithm} on {run.task} "
+            f"{'again, resumed at ' if again.get('resume') else ''}(epoch {algo.epoch}/"
             f"{self.session.total_epochs}, run dir {run.run_dir}, incarnation {self.node:x})"
         )
         return TransitionCallbackReturn.SUCCESS
@@ -217,11 +228,35 @@ class LearnerNode(LifecycleNode):
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.close()
+        self._teardown()
+        self._cleaned_up = True
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.close()
+        self._teardown()
         return TransitionCallbackReturn.SUCCESS
+
+    def _teardown(self) -> None:
+        """Destroy what configure created (so that configure can create it again)."""
+        for pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pub)
+        if self._status_pub is not None:
+            self.destroy_publisher(self._status_pub)
+        if self._sub is not None:
+            self.destroy_subscription(self._sub)
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        self._pubs, self._status_pub, self._sub, self._timer = {}, None, None, None
+
+    def _reset_for_configure(self) -> None:
+        """The state of a fresh start: a new incarnation (its policies are told apart from
+        the last one's), nothing announced, the update thread allowed to run."""
+        self.node = new_incarnation()
+        self._policy_msg, self._announce = None, 0
+        self._stopping = False
+        self._update_wanted.clear()
+        self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
 
     def close(self) -> None:
         """Let a running update finish, then a final checkpoint (if the last completed epoch
