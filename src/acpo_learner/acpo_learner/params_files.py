@@ -7,8 +7,8 @@ per algorithm of the registry, ``config/<algorithm>.yaml``: the learner's sectio
 ``update_iters`` or ``critic_lr``: fields of the same name differ between the algorithms).
 Each node gets every field it declares (sim: :class:`SimConfig` + :class:`SimNodeOptions`;
 learner: :class:`RunConfig` minus ``NOT_LEARNER`` + :class:`LearnerNodeOptions` + the
-algorithm's config class; executor: :class:`ExecutorConfig`). The values that must agree between the nodes (task,
-num_envs, seed, clip_actions, steps_per_epoch, ...) are taken from
+algorithm's config class; executor: :class:`ExecutorConfig`). The values that must agree
+between the nodes (task, num_envs, seed, clip_actions, steps_per_epoch, ...) are taken from
 :func:`acpo_learner.nodes.stack.node_parameters`, so the files configure the same graph as
 ``acpo-stack`` with default flags. Tuples become YAML lists and floats stay YAML floats (a ROS
 DOUBLE parameter refuses ``25``).

@@ -3,8 +3,8 @@
 Starts the learner (``learner_node``, node ``acpo_learner``) and, for each sim, a ``sim_node``
 (safe_sim_bridge) + ``policy_executor`` pair. Parameters come from ``params_file`` (default: the
 installed ``config/<algorithm>.yaml``, generated from that algorithm's defaults); the launch
-arguments below override it, each for every node that shares that value (task, num_envs and seed for the
-sim and the learner; steps_per_epoch for all three), so the nodes always agree.
+arguments below override it, each for every node that shares that value (task, num_envs and
+seed for the sim and the learner; steps_per_epoch for all three), so the nodes always agree.
 
 Arguments (an empty value keeps what ``params_file`` says):
   namespace        namespace of the graph (default /acpo)

@@ -20,7 +20,6 @@ from rclpy.qos import (
 
 from acpo_msgs_py.topics import TOPICS
 
-
 #: Liveliness lease of the policy's writer, in seconds. A killed process's writer stays in the
 #: ROS graph until Fast DDS's participant lease runs out (~20 s), but its liveliness is lost
 #: after this lease (measured: 1.5 s after ``kill -9``), which is what lets a sim take a
