@@ -18,7 +18,8 @@ from acpo_learner.algos.acpo import (
     xi_branch,
     xi_star,
 )
-from acpo_learner.algos.base import Batch, PolicyEval, pessimistic_cost_surrogate
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.losses import pessimistic_cost_surrogate
 
 # The golden values are the ACPO code's recursion (ρ 0.01, ϑ 0.1, ϱ 2e-4, σ ≡ 5, ξ₀ = −L̂₀).
 GOLDEN_CONFIG = ACPOConfig(
@@ -173,7 +174,7 @@ def test_quadratic_gradient_is_w_times_cost_surrogate_gradient():
 
     logp2 = logp.detach().clone().requires_grad_(True)
     ratio = torch.exp(logp2 - mb.logp_old)
-    from acpo_learner.algos.base import clipped_reward_surrogate
+    from acpo_learner.algos.losses import clipped_reward_surrogate
 
     s_r = clipped_reward_surrogate(ratio, mb.adv_r, config.clip)
     s_c = pessimistic_cost_surrogate(ratio, mb.adv_c, config.clip)

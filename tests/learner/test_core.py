@@ -255,7 +255,8 @@ def test_flat_parameters_train_exactly_like_separate_ones():
 
 
 def test_flat_per_head_clipping_matches_the_critics_own():
-    from acpo_learner.algos.base import OnPolicyConfig, OnPolicyCore
+    from acpo_learner.algos.on_policy_config import OnPolicyConfig
+    from acpo_learner.algos.on_policy_core import OnPolicyCore
 
     core = OnPolicyCore(OnPolicyConfig(steps_per_epoch=8), 4, 2, 2, 2, seed=0)
     reference = [p.detach().clone() for p in core.critics.parameters()]
@@ -274,7 +275,8 @@ def test_flat_per_head_clipping_matches_the_critics_own():
 
 
 def test_updates_flush_denormals_and_restore_the_mode_afterwards():
-    from acpo_learner.algos.base import Algorithm, OnPolicyConfig
+    from acpo_learner.algos.algorithm import Algorithm
+    from acpo_learner.algos.on_policy_config import OnPolicyConfig
 
     def denormal_product() -> float:
         return float(torch.tensor([1e-30], dtype=torch.float32) * 1e-10)  # 1e-40 < tiny

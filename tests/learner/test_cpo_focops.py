@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from acpo_learner.algos import get_algorithm
-from acpo_learner.algos.base import Batch, PolicyEval
+from acpo_learner.algos.batch import Batch, PolicyEval
 from acpo_learner.algos.cpo import (
     CASE_BOUNDARY,
     CASE_FEASIBLE,

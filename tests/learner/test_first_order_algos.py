@@ -12,15 +12,11 @@ import pytest
 import torch
 
 from acpo_learner.algos import ALGORITHMS
-from acpo_learner.algos.base import (
-    Algorithm,
-    Batch,
-    OnPolicyConfig,
-    PolicyEval,
-    clipped_reward_surrogate,
-    plain_cost_surrogate,
-)
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
 from acpo_learner.algos.cppo_pid import CPPOPID, CPPOPIDConfig
+from acpo_learner.algos.losses import clipped_reward_surrogate, plain_cost_surrogate
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.algos.p3o import P3OConfig, p3o_actor_loss
 from acpo_learner.algos.ppo import PPO, PPOConfig, ppo_actor_loss
 from acpo_learner.algos.ppo_lag import PPOLag, PPOLagConfig, lagrangian_actor_loss

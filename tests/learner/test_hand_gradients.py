@@ -15,18 +15,7 @@ import pytest
 import torch
 
 from acpo_learner.algos.acpo import ACPOConfig, acpo_actor_loss, acpo_loss_and_gradient
-from acpo_learner.algos.base import (
-    Batch,
-    HandActorLoss,
-    OnPolicyConfig,
-    OnPolicyCore,
-    PolicyEval,
-    clipped_reward_surrogate,
-    clipped_surrogate_and_slope,
-    pessimistic_cost_surrogate,
-    plain_cost_surrogate,
-    plain_surrogate_and_slope,
-)
+from acpo_learner.algos.batch import Batch, PolicyEval
 from acpo_learner.algos.focops import (
     FOCOPSConfig,
     focops_actor_loss,
@@ -34,6 +23,16 @@ from acpo_learner.algos.focops import (
     focops_hand_loss,
     focops_loss_and_gradient,
 )
+from acpo_learner.algos.losses import (
+    HandActorLoss,
+    clipped_reward_surrogate,
+    clipped_surrogate_and_slope,
+    pessimistic_cost_surrogate,
+    plain_cost_surrogate,
+    plain_surrogate_and_slope,
+)
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
+from acpo_learner.algos.on_policy_core import OnPolicyCore
 from acpo_learner.algos.p3o import P3OConfig, p3o_actor_loss, p3o_loss_and_gradient
 from acpo_learner.algos.ppo import PPOConfig, ppo_actor_loss, ppo_hand_loss
 from acpo_learner.algos.ppo_lag import (

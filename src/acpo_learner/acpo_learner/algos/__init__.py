@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from acpo_learner.algos.acpo import ACPO, ACPOConfig
-from acpo_learner.algos.base import Algorithm, OnPolicyConfig
+from acpo_learner.algos.algorithm import Algorithm
 from acpo_learner.algos.cpo import CPO, CPOConfig
 from acpo_learner.algos.cppo_pid import CPPOPID, CPPOPIDConfig
 from acpo_learner.algos.focops import FOCOPS, FOCOPSConfig
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.algos.p3o import P3O, P3OConfig
 from acpo_learner.algos.ppo import PPO, PPOConfig
 from acpo_learner.algos.ppo_lag import PPOLag, PPOLagConfig

@@ -27,10 +27,12 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.losses import PolicyLoss
 from acpo_learner.core.networks import gaussian_entropy, gaussian_log_prob
 
-if TYPE_CHECKING:
-    from acpo_learner.algos.base import Batch, OnPolicyCore, PolicyLoss
+if TYPE_CHECKING:  # on_policy_core imports this module
+    from acpo_learner.algos.on_policy_core import OnPolicyCore
 
 LOGGER = logging.getLogger("acpo_learner")
 
@@ -107,8 +109,6 @@ class CompiledStep:
     """The compiled minibatch step of one learner core for one :class:`PolicyLoss`."""
 
     def __init__(self, core: OnPolicyCore, loss: PolicyLoss | None, train_actor: bool) -> None:
-        from acpo_learner.algos.base import PolicyEval
-
         cfg = core.config
         self.core = core
         actor_shapes = [p.shape for p in core.actor.parameters()]
@@ -203,8 +203,6 @@ class CompiledStep:
 
     def _stat_keys(self, mb: Batch, consts: tuple[torch.Tensor, ...]) -> list[str]:
         """The names of the reference loss's statistics (one eager evaluation, once)."""
-        from acpo_learner.algos.base import PolicyEval
-
         with torch.no_grad():
             mean, log_std = self.core.actor(mb.obs)
             logp = gaussian_log_prob(mb.act, mean, log_std)

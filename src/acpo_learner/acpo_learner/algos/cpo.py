@@ -33,7 +33,9 @@ from typing import NamedTuple
 
 import torch
 
-from acpo_learner.algos.base import Algorithm, Batch, OnPolicyConfig, PolicyEval
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.algos.trust_region import (
     Candidate,
     backtracking_line_search,

@@ -19,8 +19,10 @@ from typing import Any
 
 import torch
 
-from acpo_learner.algos.base import Algorithm, OnPolicyConfig, suffix
+from acpo_learner.algos.algorithm import Algorithm
 from acpo_learner.algos.lagrange import PIDLagrange
+from acpo_learner.algos.metrics import suffix
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.algos.ppo_lag import combined_advantage_policy_loss, with_combined_advantage
 from acpo_learner.config import option
 

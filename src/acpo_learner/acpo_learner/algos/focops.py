@@ -30,16 +30,11 @@ from typing import Any
 
 import torch
 
-from acpo_learner.algos.base import (
-    Algorithm,
-    Batch,
-    HandActorLoss,
-    HandGradient,
-    OnPolicyConfig,
-    PolicyEval,
-    PolicyLoss,
-)
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
 from acpo_learner.algos.lagrange import Lagrange, combined_advantage
+from acpo_learner.algos.losses import HandActorLoss, HandGradient, PolicyLoss
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.config import option
 from acpo_learner.core.networks import gaussian_kl, gaussian_kl_terms
 

@@ -22,20 +22,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from acpo_learner.algos.base import (
-    Algorithm,
-    Batch,
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.losses import (
     HandGradient,
-    OnPolicyConfig,
-    PolicyEval,
     PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_and_slope,
     cost_surrogate_and_slope,
     pessimistic_cost_surrogate,
     plain_cost_surrogate,
-    suffix,
 )
+from acpo_learner.algos.metrics import suffix
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.config import option
 
 

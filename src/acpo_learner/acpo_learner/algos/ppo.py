@@ -15,16 +15,15 @@ from dataclasses import dataclass
 
 import torch
 
-from acpo_learner.algos.base import (
-    Algorithm,
-    Batch,
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.losses import (
     HandActorLoss,
-    OnPolicyConfig,
-    PolicyEval,
     PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_hand_loss,
 )
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 
 
 @dataclass(frozen=True)

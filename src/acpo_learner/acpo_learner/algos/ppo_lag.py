@@ -19,18 +19,17 @@ from typing import Any
 
 import torch
 
-from acpo_learner.algos.base import (
-    Algorithm,
-    Batch,
+from acpo_learner.algos.algorithm import Algorithm
+from acpo_learner.algos.batch import Batch, PolicyEval
+from acpo_learner.algos.lagrange import Lagrange, combined_advantage
+from acpo_learner.algos.losses import (
     HandActorLoss,
-    OnPolicyConfig,
-    PolicyEval,
     PolicyLoss,
     clipped_reward_surrogate,
     clipped_surrogate_hand_loss,
-    suffix,
 )
-from acpo_learner.algos.lagrange import Lagrange, combined_advantage
+from acpo_learner.algos.metrics import suffix
+from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.config import option
 
 

@@ -6,9 +6,9 @@ observations are ``clip((x - mean) / sqrt(var + eps), -clip, clip)``.
 
 The statistics are frozen while an epoch is collected: the policy acts, and the learner trains,
 on observations normalized with the statistics published with that policy; the epoch's raw
-observations are folded in after the update (see :class:`acpo_learner.algos.base.OnPolicyCore`).
-This keeps the acting side (a ROS executor) stateless and makes the ROS graph and the offline
-runner compute the same numbers.
+observations are folded in after the update (see
+:class:`acpo_learner.algos.on_policy_core.OnPolicyCore`). This keeps the acting side (a ROS
+executor) stateless and makes the ROS graph and the offline runner compute the same numbers.
 """
 
 from __future__ import annotations
