@@ -46,7 +46,7 @@ from acpo_learner.core.networks import (
     gaussian_entropy,
     gaussian_log_prob,
 )
-from acpo_learner.core.optim import flatten_parameters, parameter_major_index
+from acpo_learner.core.optim import flatten_parameters
 
 
 def _autograd_grads(module: torch.nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
@@ -82,15 +82,6 @@ def test_stacked_critics_backward_matches_autograd_on_a_head_major_buffer():
     rows = flat.grad.view(3, -1)
     for h in range(3):
         torch.testing.assert_close(rows[h], torch.cat([g[h].reshape(-1) for g in expected]))
-
-
-def test_parameter_major_index_reorders_an_old_flat_buffer():
-    torch.manual_seed(2)
-    params = [torch.randn(2, 3, 4), torch.randn(2, 1, 4), torch.randn(2, 4, 1)]
-    old = torch.cat([p.reshape(-1) for p in params])  # parameter-major (the former layout)
-    new = torch.cat([torch.cat([p[h].reshape(-1) for p in params]) for h in range(2)])
-    index = parameter_major_index([p.shape for p in params], heads=2)
-    torch.testing.assert_close(old[index], new, rtol=0, atol=0)
 
 
 def _ratios_with_clipped_and_boundary_values() -> torch.Tensor:
@@ -296,39 +287,6 @@ def test_critic_gradient_matches_autograd_with_l2_and_untrained_heads(train_cost
         torch.testing.assert_close(g_ours, g_ref, rtol=1e-5, atol=1e-6)
     if not train_cost_critics:
         assert all(float(g[1:].abs().max()) == 0.0 for g in ours)
-
-
-def test_critic_moments_saved_in_the_old_layout_are_reordered_on_load():
-    config = OnPolicyConfig(steps_per_epoch=8)
-    core, mb = _core_and_minibatch(config)
-    core._critic_step(mb)
-    core._critic_step(mb)
-    state = core.state_dict()
-    saved = state["critic_optimizer"]
-
-    def parameter_major(flat: torch.Tensor) -> torch.Tensor:
-        # The layout before the buffer became head-major: parameter after parameter.
-        chunks, offset = [], 0
-        for p in core.critics.parameters():
-            n = p.numel() // 3
-            chunks.append(flat.view(3, -1)[:, offset : offset + n].reshape(-1))
-            offset += n
-        return torch.cat(chunks)
-
-    legacy = {k: v for k, v in state.items() if k != "critic_layout"}
-    legacy["critic_optimizer"] = {
-        **saved,
-        "exp_avg": [parameter_major(saved["exp_avg"][0])],
-        "exp_avg_sq": [parameter_major(saved["exp_avg_sq"][0])],
-    }
-    assert not torch.equal(legacy["critic_optimizer"]["exp_avg"][0], saved["exp_avg"][0])
-    for loaded_state in (state, legacy):
-        fresh, _ = _core_and_minibatch(config)
-        fresh.load_state_dict(loaded_state)
-        for name in ("exp_avg", "exp_avg_sq"):
-            torch.testing.assert_close(
-                getattr(fresh.critic_optimizer, name)[0], saved[name][0], rtol=0, atol=0
-            )
 
 
 def test_focops_hand_gradient_matches_autograd_of_the_reference_form():

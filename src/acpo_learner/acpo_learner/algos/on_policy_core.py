@@ -33,12 +33,7 @@ from acpo_learner.core.networks import (
     gaussian_log_prob_from_z,
 )
 from acpo_learner.core.normalizer import RunningNormalizer
-from acpo_learner.core.optim import (
-    Adam,
-    clip_grad_norm_,
-    flatten_parameters,
-    parameter_major_index,
-)
+from acpo_learner.core.optim import Adam, clip_grad_norm_, flatten_parameters
 from acpo_learner.core.policy import Policy, sampling_seed
 
 LOGGER = logging.getLogger("acpo_learner")
@@ -484,6 +479,8 @@ class OnPolicyCore:
             "critics": self.critics.state_dict(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
+            # Nothing reads this marker now (the moments are head-major); it stays because
+            # earlier builds reorder the critics' moments of a checkpoint that lacks it.
             "critic_layout": "head_major",
             "normalizer": self.normalizer.state_dict(),
             "window": self.window.state_dict(),
@@ -498,13 +495,6 @@ class OnPolicyCore:
         self.critics.load_state_dict(state["critics"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        if state.get("critic_layout") != "head_major":
-            # Saved before the critics' flat buffer became head-major: reorder the moments.
-            shapes = [p.shape for p in self.critics.parameters()]
-            index = parameter_major_index(shapes, 1 + self.num_costs)
-            opt = self.critic_optimizer
-            opt.exp_avg = [opt.exp_avg[0][index]]
-            opt.exp_avg_sq = [opt.exp_avg_sq[0][index]]
         self.normalizer.load_state_dict(state["normalizer"])
         if self.config.obs_normalize and self.normalizer.count:
             self.policy.set_normalizer(*self.normalizer.scale())

@@ -10,7 +10,6 @@ arithmetic itself runs as PyTorch's fused Adam kernel over all parameters.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
 import torch
@@ -138,20 +137,3 @@ def flatten_parameters(params: list[torch.nn.Parameter], heads: int = 1) -> torc
             p.grad = grad_table[:, offset : offset + n].view(p.shape)
             offset += n
     return flat
-
-
-def parameter_major_index(shapes: list[torch.Size], heads: int) -> torch.Tensor:
-    """For a head-major flat buffer (``flatten_parameters(..., heads)``), the position each of
-    its elements has in the parameter-major buffer (``heads = 1``) of the same parameters:
-    ``head_major = parameter_major[index]``. Converts optimizer moments saved in the old
-    layout."""
-    sizes = [math.prod(s) for s in shapes]
-    per_head = sum(sizes) // heads
-    index = torch.empty(heads, per_head, dtype=torch.long)
-    start = offset = 0
-    for size in sizes:
-        n = size // heads
-        index[:, offset : offset + n] = torch.arange(start, start + size).view(heads, n)
-        start += size
-        offset += n
-    return index.view(-1)
