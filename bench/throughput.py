@@ -42,11 +42,6 @@ def raw_steps_per_second(task: str, num_envs: int, steps: int, seed: int = 0) ->
     return (len(actions) * num_envs) / elapsed
 
 
-def transition(obs: np.ndarray, action: np.ndarray, logp: np.ndarray, out) -> Transition:
-    fields = (out.reward, out.cost, out.terminated, out.truncated, out.next_obs)
-    return Transition(obs, action, logp, *fields)
-
-
 def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_kwargs: dict):
     """``epochs`` epochs of the runner's loop (no checkpoint/metrics I/O); per-epoch timings."""
     env = VectorEnv(task, num_envs, seed=0)
@@ -60,7 +55,7 @@ def training_run(task: str, num_envs: int, algo_name: str, epochs: int, config_k
         while not algo.epoch_ready:
             action, logp = algo.act(obs)
             out = env.step(action)
-            algo.record(transition(obs, action, logp, out))
+            algo.record(Transition.of_step(obs, action, logp, out))
             obs = out.obs
         rollout = time.perf_counter() - start
         stats = algo.update()
@@ -87,7 +82,7 @@ def rollout_breakdown(task: str, num_envs: int, algo_name: str, config_kwargs: d
         t1 = clock()
         out = env.step(action)
         t2 = clock()
-        algo.record(transition(obs, action, logp, out))
+        algo.record(Transition.of_step(obs, action, logp, out))
         t3 = clock()
         act_s, env_s, record_s = act_s + t1 - t0, env_s + t2 - t1, record_s + t3 - t2
         obs = out.obs

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from acpo_learner.algos import get_algorithm
-from acpo_learner.core.buffer import Transition
+from acpo_learner.runner import rollout_epoch
 from safe_sim_bridge.vector import VectorEnv
 
 
@@ -94,17 +94,7 @@ def recorded_algorithm(algorithm: str, task: str, backend: str, passes: int):
         kwargs["kl_early_stop"] = False
     config = cls.config_class(**kwargs)
     algo = cls(config, env.obs_dim, env.act_dim, 8, env.num_costs, seed=0)
-    obs = env.reset_epoch(0)
-    while not algo.epoch_ready:
-        action, logp = algo.act(obs)
-        out = env.step(action)
-        algo.record(
-            Transition(
-                obs, action, logp, out.reward, out.cost, out.terminated, out.truncated,
-                out.next_obs,
-            )
-        )  # fmt: skip
-        obs = out.obs
+    rollout_epoch(algo, env)
     return algo, env
 
 

@@ -17,7 +17,7 @@ import torch
 
 from acpo_learner.algos import ALGORITHMS, get_algorithm
 from acpo_learner.algos.compiled import BACKEND_ENV, resolve_backend
-from acpo_learner.core.buffer import Transition
+from acpo_learner.runner import rollout_epoch
 from safe_sim_bridge.vector import VectorEnv
 
 TASK, NUM_ENVS = "SafetyToyBudget-v0", 2
@@ -38,17 +38,7 @@ def _train(name: str, backend: str, epochs: int = 2, **overrides):
     algo = cls(config, env.obs_dim, env.act_dim, NUM_ENVS, env.num_costs, seed=5)
     records = []
     for _ in range(epochs):
-        obs = env.reset_epoch(algo.epoch)
-        while not algo.epoch_ready:
-            action, logp = algo.act(obs)
-            out = env.step(action)
-            algo.record(
-                Transition(
-                    obs, action, logp, out.reward, out.cost, out.terminated, out.truncated,
-                    out.next_obs,
-                )
-            )  # fmt: skip
-            obs = out.obs
+        rollout_epoch(algo, env)
         stats = algo.update()
         records.append({k: v for k, v in stats.items() if not k.startswith("time/")})
     env.close()

@@ -444,6 +444,23 @@ def signals_deferred() -> Iterator[None]:
                 signal.raise_signal(signum)
 
 
+def rollout_epoch(algo: Any, env: Any, progress: Callable[[int], None] | None = None) -> int:
+    """One epoch of acting and recording (the offline loop's rollout; benchmarks and tests
+    use it too): from ``env.reset_epoch`` until the algorithm's epoch is full. ``progress``
+    gets the env steps so far after every vector step. Returns the env steps taken."""
+    obs = env.reset_epoch(algo.epoch)
+    steps, n = 0, env.num_envs
+    while not algo.epoch_ready:
+        action, logp = algo.act(obs)
+        out = env.step(action)
+        algo.record(Transition.of_step(obs, action, logp, out))
+        obs = out.obs
+        steps += n
+        if progress is not None:
+            progress(steps)
+    return steps
+
+
 class TrainingSession:
     """A run directory and the algorithm trained in it: resume, per-epoch metrics and
     checkpoints. The offline loop (:func:`train`) and the ROS learner node both drive one, so
@@ -606,31 +623,16 @@ def train(
             dynamic_ncols=True,
             desc=f"{run.algorithm} {run.task}",
         )
+
+    def advance_bar(steps: int) -> None:  # every ~1000 env steps of the epoch
+        if steps % 1000 < run.num_envs:
+            bar.update(steps - bar.n + algo.epoch * steps_per_epoch)
+
     records: list[dict[str, Any]] = []
     try:
         while not session.done:
             start = time.perf_counter()
-            obs = env.reset_epoch(algo.epoch)
-            steps = 0
-            while not algo.epoch_ready:
-                action, logp = algo.act(obs)
-                out = env.step(action)
-                algo.record(
-                    Transition(
-                        obs=obs,
-                        action=action,
-                        logp=logp,
-                        reward=out.reward,
-                        cost=out.cost,
-                        terminated=out.terminated,
-                        truncated=out.truncated,
-                        next_obs=out.next_obs,
-                    )
-                )
-                obs = out.obs
-                steps += run.num_envs
-                if bar is not None and steps % 1000 < run.num_envs:
-                    bar.update(steps - bar.n + algo.epoch * steps_per_epoch)
+            rollout_epoch(algo, env, None if bar is None else advance_bar)
             rollout_time = time.perf_counter() - start
             record = session.update()
             elapsed = time.perf_counter() - start

@@ -39,6 +39,15 @@ class Transition:
     truncated: np.ndarray
     next_obs: np.ndarray
 
+    @classmethod
+    def of_step(cls, obs: np.ndarray, action: np.ndarray, logp: np.ndarray, out) -> Transition:
+        """The transition of acting with ``action`` (log-density ``logp``) in ``obs``, where
+        ``out`` is the vector env's step result (``reward``, ``cost``, ``terminated``,
+        ``truncated``, ``next_obs``)."""
+        return cls(
+            obs, action, logp, out.reward, out.cost, out.terminated, out.truncated, out.next_obs
+        )
+
 
 @dataclass(frozen=True)
 class Episode:
