@@ -138,3 +138,40 @@ def test_auto_resolves_from_the_environment(monkeypatch):
     monkeypatch.setenv(BACKEND_ENV, "fastest")
     with pytest.raises(ValueError, match=BACKEND_ENV):
         resolve_backend("auto")
+
+
+_COMPILE_ONCE = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_grad_backends import _train
+run = _train("ppo", "compiled", epochs=1)
+print("backend", run[0].core.grad_backend)
+"""
+
+
+def test_a_damaged_library_in_the_inductor_cache_is_compiled_again(tmp_path):
+    """Two processes compiling the same program at once can leave a truncated ``.so`` in the
+    shared inductor cache (seen here: "file too short"); a later process must not fall back
+    to ``hand`` for good because of it, but remove the library and compile again."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+    script = _COMPILE_ONCE.format(tests=str(Path(__file__).parent))
+
+    def compile_once() -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+        )
+
+    first = compile_once()
+    assert "backend compiled" in first.stdout, first.stderr[-2000:]
+    libraries = list((tmp_path / "inductor").rglob("*.main.so"))  # the compiled programs
+    assert libraries, "the compile left no program library in the cache"
+    for library in libraries:  # what a killed or racing writer leaves behind
+        library.write_bytes(library.read_bytes()[:64])
+    second = compile_once()
+    assert "backend compiled" in second.stdout, second.stderr[-2000:]
+    assert "damaged library" in second.stderr

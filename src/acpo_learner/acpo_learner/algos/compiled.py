@@ -22,7 +22,9 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
@@ -229,11 +231,53 @@ class CompiledStep:
             stats, mse = self._step(*args)
         else:
             try:  # compilation happens here, before any state is touched
-                stats, mse = self._step(*args)
+                stats, mse = self._compile_and_run(args)
             except Exception as error:
                 c_opt.step_count -= 1
                 if self.train_actor:
                     a_opt.step_count -= 1
-                raise CompileUnavailable(str(error).splitlines()[0][:200]) from error
+                raise CompileUnavailable(_summary(error)) from error
             self.verified = True
         return stats, self.keys, mse
+
+    def _compile_and_run(self, args: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first call. The shared on-disk inductor cache can hold a damaged library
+        (measured: a truncated ``.so``, "file too short", left by two processes compiling the
+        same program at once), which every later process would load again: if loading one
+        fails, it is removed and the step compiled once more."""
+        try:
+            return self._step(*args)
+        except Exception as error:
+            damaged = _damaged_library(error)
+            if damaged is None:
+                raise
+            LOGGER.warning(
+                "torch.compile: the inductor cache holds a damaged library (%s); removing "
+                "it and compiling again",
+                _summary(error),
+            )
+            damaged.unlink(missing_ok=True)
+            torch._dynamo.reset()
+            return self._step(*args)
+
+
+def _damaged_library(error: Exception) -> Path | None:
+    """The cached shared library a compile error says could not be loaded, if it lies in the
+    inductor cache directory (nothing else is ever removed)."""
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    root = Path(cache_dir()).resolve()
+    for match in re.finditer(r"(/\S+\.so): ", str(error)):
+        path = Path(match.group(1)).resolve()
+        if root in path.parents and path.is_file():
+            return path
+    return None
+
+
+def _summary(error: Exception) -> str:
+    """The first line of a compile error and the line with its cause (inductor puts it
+    after the first, before a hint to set TORCHDYNAMO_VERBOSE)."""
+    lines = [x for x in str(error).splitlines() if x.strip() and not x.startswith("Set TORCH")]
+    lines = lines or [repr(error)]
+    text = lines[0] if len(lines) == 1 else f"{lines[0]} {lines[-1]}"
+    return text[:300]
