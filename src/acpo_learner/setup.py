@@ -32,6 +32,7 @@ setup(
             "acpo-eval = acpo_learner.cli.evaluate:main",
             "acpo-plot = acpo_learner.cli.plot:main",
             "acpo-export = acpo_learner.cli.export:main",
+            "acpo-inspect = acpo_learner.cli.inspect:main",
             "acpo-stack = acpo_learner.nodes.stack:main",
             "stack = acpo_learner.nodes.stack:main",
             "learner_node = acpo_learner.nodes.learner_node:main",

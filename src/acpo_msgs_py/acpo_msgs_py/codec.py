@@ -479,6 +479,57 @@ def decode_transitions(
     )
 
 
+# ------------------------------------------------------------------ inspection
+class ArrayView(NamedTuple):
+    """An array message as inspection tools show it (:func:`view_array`): its header, the
+    labels of its axes after the header, its values by field, and ``error``, '' if the
+    kind's ``decode_*`` accepts the message, else that decoder's :class:`MessageError` text."""
+
+    header: Header
+    axes: tuple[str, ...]
+    fields: dict[str, np.ndarray]
+    error: str
+
+
+_ARRAY_DECODERS = {
+    "observation": decode_observation,
+    "action": decode_action,
+    "resync": decode_resync,
+    "reward": decode_reward,
+    "cost": decode_cost,
+    "transitions": decode_transitions,
+}
+
+
+def view_array(msg: Any) -> ArrayView:
+    """Any array message of the contract, for display (``acpo-inspect echo``): the header of
+    whatever kind it names, and the payload split by the last axis' field list
+    (``action:6,logp:1``) or, without one, as a single field named after the kind. Unlike the
+    ``decode_*`` functions it keeps non-finite values, bad flags and a wrong ``crc`` (they are
+    reported in ``error``); it raises :class:`MessageError` only when there is no ACPO header
+    to read or the layout does not describe the data."""
+    kind = header_kind(msg)
+    if not kind:
+        raise MessageError("layout.dim[0].label: not an ACPO header")
+    dims = list(msg.layout.dim)
+    free = [None] * (len(dims) - 1)
+    header, values, labels = _decode_array(msg, kind, free, free)
+    if labels and ":" in labels[-1]:
+        fields = _parse_fields(kind, labels[-1], len(labels))
+        parts = _split_fields(kind, values, labels[-1], len(labels), fields)
+    else:
+        parts = {kind: values}
+    decoder = _ARRAY_DECODERS.get(kind)
+    error = f"{kind}: unknown message kind"
+    if decoder is not None:
+        try:
+            decoder(msg)
+            error = ""
+        except MessageError as err:
+            error = str(err)
+    return ArrayView(header, tuple(labels), parts, error)
+
+
 # ------------------------------------------------------------------ diagnostics helpers
 def _number(value: float) -> str:
     return repr(float(value))

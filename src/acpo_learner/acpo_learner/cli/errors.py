@@ -15,10 +15,6 @@ import logging
 import sys
 from typing import NoReturn
 
-from acpo_learner.config import ConfigError
-from acpo_learner.core.checkpoint import CheckpointError
-from acpo_learner.runner import ResumeMismatch, RunDirError, RunDirNotEmpty
-
 USAGE = 2
 FAILURE = 1
 INTERRUPTED = 130
@@ -34,7 +30,13 @@ class OneLineParser(argparse.ArgumentParser):
 
 def exit_status(error: BaseException) -> int | None:
     """:data:`USAGE` or :data:`FAILURE` for an error of bad input, None for anything else."""
+    # Imported here: they pull in torch, which a light client of this module (acpo-inspect)
+    # does not need.
     import gymnasium
+
+    from acpo_learner.config import ConfigError
+    from acpo_learner.core.checkpoint import CheckpointError
+    from acpo_learner.runner import ResumeMismatch, RunDirError, RunDirNotEmpty
 
     if isinstance(error, ConfigError | RunDirNotEmpty | ResumeMismatch | gymnasium.error.Error):
         return USAGE
