@@ -49,7 +49,7 @@ REQUIRED_DEPENDS: dict[str, dict[str, set[str]]] = {
 CONSOLE_SCRIPTS: dict[str, tuple[str, ...]] = {
     "acpo_msgs_py": (),
     "safe_sim_bridge": (),
-    "acpo_learner": ("acpo-train", "acpo-eval", "acpo-plot", "acpo-export"),
+    "acpo_learner": ("acpo-train", "acpo-eval", "acpo-plot", "acpo-export", "acpo-inspect"),
     "acpo_runtime": ("deploy_node",),
 }
 
