@@ -689,6 +689,23 @@ class EpochAssembly:
 
 
 # ------------------------------------------------------------------ the watchdog
+def peer_timeout_option(waiting_for: str = "a peer") -> Any:
+    """The ``peer_timeout`` parameter of a node's options (every node has one)."""
+    return option(
+        10.0,
+        f"report (log, /diagnostics WARN) after waiting this many seconds for {waiting_for} "
+        "(0: never)",
+        low=0.0,
+    )
+
+
+def status_period_option() -> Any:
+    """The ``status_period`` parameter of a node's options (every node has one)."""
+    return option(
+        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
+    )
+
+
 class Watchdog:
     """How long a node has waited for its peer, and when to say so (every ``timeout``)."""
 

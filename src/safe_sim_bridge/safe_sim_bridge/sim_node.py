@@ -44,8 +44,10 @@ from safe_sim_bridge.lockstep import (
     StepOutput,
     Watchdog,
     option,
+    peer_timeout_option,
     publisher_report,
     status_line,
+    status_period_option,
 )
 
 
@@ -61,14 +63,8 @@ class SimNodeOptions:
         "chunk) after this many seconds (0: never)",
         low=0.0,
     )
-    peer_timeout: float = option(
-        10.0,
-        "report (log, /diagnostics WARN) after waiting this many seconds for a peer (0: never)",
-        low=0.0,
-    )
-    status_period: float = option(
-        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
-    )
+    peer_timeout: float = peer_timeout_option()
+    status_period: float = status_period_option()
 
 
 def announcement(msg: Any) -> Announcement:

@@ -62,7 +62,9 @@ from safe_sim_bridge.lockstep import (
     Watchdog,
     announced_settings,
     new_incarnation,
+    peer_timeout_option,
     publisher_report,
+    status_period_option,
 )
 
 TRANSITION_FIELDS = tuple(f.name for f in dataclasses.fields(Transition))
@@ -87,15 +89,8 @@ class LearnerNodeOptions:
         "(a flood may have pushed it out of a reader's queue; 0: never)",
         low=0.0,
     )
-    peer_timeout: float = option(
-        10.0,
-        "report (log, /diagnostics WARN) after waiting this many seconds for transitions "
-        "(0: never)",
-        low=0.0,
-    )
-    status_period: float = option(
-        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
-    )
+    peer_timeout: float = peer_timeout_option("transitions")
+    status_period: float = status_period_option()
 
 
 COUNTERS = (

@@ -46,9 +46,11 @@ from safe_sim_bridge.lockstep import (
     Watchdog,
     executor_mismatches,
     new_incarnation,
+    peer_timeout_option,
     publisher_report,
     read_settings,
     status_line,
+    status_period_option,
 )
 
 
@@ -64,14 +66,8 @@ class ExecutorConfig:
     sim_id: int = option(
         0, "id of the sim served (its sampling stream; 0 = the offline one)", low=0
     )
-    peer_timeout: float = option(
-        10.0,
-        "report (log, /diagnostics WARN) after waiting this many seconds for a peer (0: never)",
-        low=0.0,
-    )
-    status_period: float = option(
-        1.0, "publish this node's status on /diagnostics every this many seconds", low=0.1
-    )
+    peer_timeout: float = peer_timeout_option()
+    status_period: float = status_period_option()
 
 
 class PolicyExecutor(Node):
