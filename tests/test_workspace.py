@@ -49,7 +49,14 @@ REQUIRED_DEPENDS: dict[str, dict[str, set[str]]] = {
 CONSOLE_SCRIPTS: dict[str, tuple[str, ...]] = {
     "acpo_msgs_py": (),
     "safe_sim_bridge": (),
-    "acpo_learner": ("acpo-train", "acpo-eval", "acpo-plot", "acpo-export", "acpo-inspect"),
+    "acpo_learner": (
+        "acpo-train",
+        "acpo-eval",
+        "acpo-plot",
+        "acpo-export",
+        "acpo-inspect",
+        "acpo-record",
+    ),
     "acpo_runtime": ("deploy_node",),
 }
 

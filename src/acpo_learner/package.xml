@@ -13,8 +13,9 @@
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <depend>safe_sim_bridge</depend>
-  <!-- torch, mujoco, gymnasium and safetensors come from requirements.txt (pip), as the
-       Jazzy guide on Python packages recommends; rosdep has no pinned keys for them. -->
+  <!-- torch, mujoco, gymnasium, safetensors and rosbags (acpo-record) come from
+       requirements.txt (pip), as the Jazzy guide on Python packages recommends; rosdep has
+       no pinned keys for them. -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

@@ -33,6 +33,7 @@ setup(
             "acpo-plot = acpo_learner.cli.plot:main",
             "acpo-export = acpo_learner.cli.export:main",
             "acpo-inspect = acpo_learner.cli.inspect:main",
+            "acpo-record = acpo_learner.cli.record:main",
             "acpo-stack = acpo_learner.nodes.stack:main",
             "stack = acpo_learner.nodes.stack:main",
             "learner_node = acpo_learner.nodes.learner_node:main",

@@ -6,6 +6,12 @@ talking over the same topics as the three-process graph. The flags are those of
 arguments after ``--ros-args`` are honoured too. This is what ``make train`` runs. Ctrl-C lets
 a running update finish, then stops every node with a final checkpoint.
 
+Recording: ``--record PATH`` records the namespace's topics and ``/diagnostics`` while
+training, into the rosbag2 MCAP bag directory PATH (``acpo-record``'s recorder on a node of the
+same context and executor, see :mod:`acpo_learner.cli.record`); ``--record true`` into
+``<run-dir>/bags/rosbag2_YYYY_MM_DD-HH_MM_SS``. The bag is finalised when training ends or is
+interrupted. Recording changes nothing in the run (tests/ros/test_record.py).
+
 Executor: a ``SingleThreadedExecutor``. The learner trains on its own update thread, so
 message, parameter and lifecycle callbacks are served during an update (what a
 ``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -79,13 +86,18 @@ def run_stack(
     timeout_sec: float | None = None,
     executor_class: type = SingleThreadedExecutor,
     stop: StopOnSignal | None = None,
+    record: str | os.PathLike | None = None,
+    recorded: dict[str, int] | None = None,
 ) -> list[dict[str, Any]]:
     """Train through the composed graph; return the learner's per-epoch records.
 
     ``context`` must be initialised by the caller (tests use one per run); without it the
     default context is used. Raises ``TimeoutError`` if training does not finish in time.
     ``stop`` (entered by the caller) ends training early on Ctrl-C/SIGTERM; the learner then
-    checkpoints the last completed epoch and the records so far are returned.
+    checkpoints the last completed epoch and the records so far are returned. ``record``: a
+    bag directory to record the namespace's topics into (:class:`acpo_learner.cli.record.
+    Recorder`, on this executor), finalised on the way out, also after an error;
+    ``recorded`` (a dict) receives its message count per topic.
     """
     overrides = node_parameters(run, algo_config)
     kwargs = {"namespace": namespace, "context": context}
@@ -94,13 +106,25 @@ def run_stack(
     # executor time on each wait, twice per vector step (bench/ros_throughput.py). Their
     # parameters are all read-only and mirrored by the learner's.
     lean = {**kwargs, "start_parameter_services": False}
-    executor_node = PolicyExecutor(parameter_overrides=overrides["executor"], **lean)
-    sim = SimNode(parameter_overrides=overrides["sim"], **lean)
-    nodes = [learner, executor_node, sim]
+    nodes = [learner]
+    recorder = None
     executor = executor_class(context=context)
-    for node in nodes:
-        executor.add_node(node)
     try:
+        if record is not None and learner.session is not None:
+            # Before the sim and the executor: their first messages are recorded too (the
+            # learner's policy is latched, the recorder gets it as a late joiner).
+            from acpo_learner.cli.record import Recorder
+
+            rec_node = rclpy.create_node(
+                "recorder", enable_rosout=False, start_parameter_services=False, **kwargs
+            )
+            nodes.append(rec_node)
+            recorder = Recorder(rec_node, record, namespace)
+        nodes.append(PolicyExecutor(parameter_overrides=overrides["executor"], **lean))
+        sim = SimNode(parameter_overrides=overrides["sim"], **lean)
+        nodes.append(sim)
+        for node in nodes:
+            executor.add_node(node)
         if learner.session is None or sim.sim is None:
             raise ConfigureError("a node failed to configure (the reason is in its log)")
         if stop is not None:
@@ -111,9 +135,27 @@ def run_stack(
         return learner.records
     finally:
         learner.close()
+        if recorder is not None:
+            # The last epoch's metrics may still be queued for the recorder: take them.
+            in_executor = recorder.node in executor.get_nodes()
+            counts = recorder.finish(executor if in_executor else None)
+            if recorded is not None:
+                recorded.update(counts)
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
+
+
+def record_path(value: str | None, run_dir: str) -> Path | None:
+    """``--record``: None for off (absent, ``false``), ``<run_dir>/bags/rosbag2_<time>`` for
+    ``true``, else the path given."""
+    if value is None or value.lower() in ("false", "0", "no", "off", ""):
+        return None
+    if value.lower() in ("true", "1", "yes", "on"):
+        from acpo_learner.cli.record import default_bag_name
+
+        return Path(run_dir) / "bags" / default_bag_name()
+    return Path(value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,18 +165,23 @@ def main(argv: list[str] | None = None) -> int:
     cli_args = rclpy.utilities.remove_ros_args(argv)[1:]
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--namespace", default=DEFAULT_NAMESPACE)
+    pre.add_argument("--record", default=None)
     known, rest = pre.parse_known_args(cli_args)
     try:
         run, algo_config = train_cli.parse(rest, prog="acpo-stack")
     except ValueError as error:
         print(f"acpo-stack: error: {error}", file=sys.stderr)
         return 2
+    bag = record_path(known.record, run.run_dir)
+    if bag is not None and bag.exists():
+        print(f"acpo-stack: error: --record: {bag} exists already", file=sys.stderr)
+        return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = StopOnSignal()
     try:
         with stop:
-            records = run_stack(run, algo_config, known.namespace, stop=stop)
+            records = run_stack(run, algo_config, known.namespace, stop=stop, record=bag)
     except ConfigureError as error:
         print(f"acpo-stack: error: {error}", file=sys.stderr)
         return 1
@@ -154,9 +201,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{run.run_dir}/checkpoints (continue with --resume true)",
             file=sys.stderr,
         )
+        if bag is not None:
+            print(f"acpo-stack: the recording is finalised in {bag}", file=sys.stderr)
         return 130
     if records:
         train_cli.print_summary(records[-1], run.run_dir)
+    if bag is not None:
+        print(f"acpo-stack: recorded the run's topics to {bag}", file=sys.stderr)
     return 0
 
 
