@@ -25,6 +25,12 @@ BIN = Path(sys.executable).parent
 SCRIPTS = {"sim": "sim_node", "executor": "policy_executor", "learner": "learner_node"}
 
 
+def role(name: str) -> str:
+    """``sim_2`` -> ``sim``: the node a process name runs (several sims: ``sim_i``,
+    ``executor_i``)."""
+    return name.split("_")[0]
+
+
 def _private_network() -> subprocess.Popen | None:
     """A process holding a fresh network namespace with ``lo`` up (root only), or None."""
     if os.geteuid() != 0 or not (shutil.which("unshare") and shutil.which("nsenter")):
@@ -42,14 +48,23 @@ def _private_network() -> subprocess.Popen | None:
 
 
 class Graph:
-    """sim_node, policy_executor and learner_node with the given ROS parameters."""
+    """sim_node, policy_executor and learner_node with the given ROS parameters, keyed by
+    process name: ``learner``, and ``sim``/``executor`` or, for several sims, ``sim_i``/
+    ``executor_i`` (their extra ROS arguments, e.g. namespace and remaps, in ``ros_args``)."""
 
-    def __init__(self, workdir: Path, domain_id: int, params: dict[str, dict[str, Any]]) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        domain_id: int,
+        params: dict[str, dict[str, Any]],
+        ros_args: dict[str, list[str]] | None = None,
+    ) -> None:
         self.workdir, self.params = workdir, params
+        self.ros_args = ros_args or {}
         self.env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id)}
         self.env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.procs: dict[str, subprocess.Popen] = {}
-        self.starts: dict[str, list[float]] = {name: [] for name in SCRIPTS}
+        self.starts: dict[str, list[float]] = {name: [] for name in params}
         self.holder = _private_network()
         self.run_dir = Path(params["learner"]["run_dir"])
 
@@ -62,7 +77,7 @@ class Graph:
 
     def start(self, name: str, **extra: Any) -> None:
         values = {**self.params[name], **extra}
-        args = [str(BIN / SCRIPTS[name]), "--ros-args"]
+        args = [str(BIN / SCRIPTS[role(name)]), "--ros-args", *self.ros_args.get(name, [])]
         for key, value in values.items():
             args += ["-p", f"{key}:={value}"]
         if self.holder is not None:
@@ -76,7 +91,7 @@ class Graph:
         self.starts[name].append(time.time())
 
     def start_all(self) -> None:
-        for name in ("learner", "sim", "executor"):
+        for name in sorted(self.params, key=lambda n: role(n) != "learner"):
             self.start(name)
 
     def signal(self, name: str, sig: int) -> None:
@@ -125,7 +140,7 @@ class Graph:
         return proc.returncode
 
     def tails(self, chars: int = 3000) -> str:
-        return "\n".join(f"--- {n}.log\n{self.text(n)[-chars:]}" for n in SCRIPTS)
+        return "\n".join(f"--- {n}.log\n{self.text(n)[-chars:]}" for n in self.params)
 
     def close(self) -> None:
         for proc in self.procs.values():

@@ -3,17 +3,20 @@
 Not part of the test run (no ``test_`` prefix); run it by hand::
 
     .venv/bin/python tests/ros/soak.py --minutes 10 --workdir /tmp/soak
+    .venv/bin/python tests/ros/soak.py --sims 4 --epochs 300 --workdir /tmp/soak4
 
-Every ``--period`` seconds (jittered) one node is killed (-9) and restarted (the learner with
-``resume``) or paused for 1-5 s. At the end the run must equal the offline runner's (metrics
-and final tensors), and the RSS of each process is printed at its first and last sample.
+Every ``--period`` seconds (jittered) one process is killed (-9) and restarted (the learner
+with ``resume``) or paused for 1-5 s. With one sim the run must equal the offline runner's
+(metrics and final tensors); with ``--sims K`` (K sim + executor pairs in ``/sim_i`` feeding
+one learner, 2 envs each) it must equal the same graph's fault-free run, trained first (each
+executor samples on its own stream, so no offline run reproduces it). Each process's RSS is
+printed after its warm-up (a tenth of its samples) and at its last sample.
 """
 
 from __future__ import annotations
 
 import argparse
 import random
-import signal
 import sys
 import time
 from pathlib import Path
@@ -21,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 from graph_processes import Graph
-from test_graph import assert_same_run
+from test_graph import assert_same_run, without_ros_counters
 
 from acpo_learner.algos import ACPOConfig
 from acpo_learner.runner import RunConfig, train
@@ -42,24 +45,57 @@ def main() -> int:
     parser.add_argument("--period", type=float, default=60.0, help="seconds between faults")
     parser.add_argument("--workdir", type=Path, required=True)
     parser.add_argument("--seed", type=int, default=0, help="of the fault schedule")
+    parser.add_argument("--sims", type=int, default=1, help="sim + executor pairs")
+    parser.add_argument("--epochs", type=int, default=0, help="default: from --minutes")
     args = parser.parse_args()
     rng = random.Random(args.seed)
-    shared = {"task": TASK, "num_envs": 2, "seed": 11, "steps_per_epoch": 2000}
-    # About 1.5 s of rollout and update per epoch here: enough epochs for the whole soak.
-    epochs = max(4, int(args.minutes * 60 / 1.5))
-    algo = {"total_steps": epochs * 2000, "update_iters": 2, "batch_size": 500}
-    offline_dir = args.workdir / "offline"
-    print(f"offline reference: {epochs} epochs", flush=True)
-    run = RunConfig(task=TASK, num_envs=2, seed=11, run_dir=str(offline_dir), progress=False,
-                    tensorboard=False)  # fmt: skip
-    offline = train(run, ACPOConfig(steps_per_epoch=2000, **algo))
-    params = {
-        "sim": {**shared, "chunk_steps": 100},
-        "executor": {"steps_per_epoch": 2000},
-        "learner": {**shared, **algo, "run_dir": args.workdir / "run", "tensorboard": "false"},
-    }
+    sims = args.sims
+    # About 1.5 s of rollout and update per epoch here (one sim): enough for the whole soak.
+    epochs = args.epochs or max(4, int(args.minutes * 60 / 1.5))
+    steps = 2000 if sims == 1 else 500 * sims
+    shared = {"task": TASK, "num_envs": 2 * sims, "seed": 11, "steps_per_epoch": steps}
+    algo = {"total_steps": epochs * steps, "update_iters": 2, "batch_size": 500}
+    domain = rng.randint(101, 200)
+
+    def graph_for(workdir: Path) -> Graph:
+        learner = {**shared, **algo, "run_dir": workdir / "run", "tensorboard": "false"}
+        if sims == 1:
+            params = {
+                "sim": {**shared, "chunk_steps": 100},
+                "executor": {"steps_per_epoch": steps},
+                "learner": learner,
+            }
+            return Graph(workdir, domain, params)
+        params: dict = {"learner": {**learner, "num_sims": sims}}
+        ros_args = {}
+        remaps = ["-r", "sim/transitions:=/sim/transitions"]
+        remaps += ["-r", "learner/policy:=/learner/policy"]
+        for i in range(sims):
+            per_sim = {"num_envs": 2, "steps_per_epoch": 500, "sim_id": i}
+            params[f"sim_{i}"] = {**shared, **per_sim, "chunk_steps": 100}
+            params[f"executor_{i}"] = {"steps_per_epoch": 500, "sim_id": i}
+            for name in (f"sim_{i}", f"executor_{i}"):
+                ros_args[name] = ["-r", f"__ns:=/sim_{i}", *remaps]
+        return Graph(workdir, domain, params, ros_args)
+
+    reference_dir = args.workdir / ("offline" if sims == 1 else "reference")
+    print(f"reference ({'offline runner' if sims == 1 else 'fault-free graph'}): "
+          f"{epochs} epochs, {sims} sim(s)", flush=True)  # fmt: skip
+    if sims == 1:
+        run = RunConfig(task=TASK, num_envs=2, seed=11, run_dir=str(reference_dir),
+                        progress=False, tensorboard=False)  # fmt: skip
+        reference = train(run, ACPOConfig(steps_per_epoch=steps, **algo))
+    else:
+        reference_dir.mkdir(parents=True, exist_ok=True)
+        with graph_for(reference_dir) as graph:
+            graph.start_all()
+            assert graph.finish(timeout=epochs * 60 + 600) == 0, graph.tails()
+            # The ros/* counters (re-sends, restarts) are the faults' own: not compared.
+            reference = [without_ros_counters(r) for r in graph.metrics()]
+            reference_dir = graph.run_dir
+        print(f"reference done: {len(reference)} epochs", flush=True)
     rss: dict[str, list[int]] = {}
-    with Graph(args.workdir, rng.randint(101, 200), params) as graph:
+    with graph_for(args.workdir) as graph:
         graph.start_all()
         deadline = time.monotonic() + args.minutes * 60
         next_fault = time.monotonic() + args.period * rng.uniform(0.5, 1.5)
@@ -70,7 +106,7 @@ def main() -> int:
                         rss_kib(proc.pid)
                     )
             if time.monotonic() >= next_fault:
-                node, kind = rng.choice(list(params)), rng.choice(["kill", "pause"])
+                node, kind = rng.choice(list(graph.params)), rng.choice(["kill", "pause"])
                 print(f"{time.strftime('%X')} epoch {graph.epochs()}: {kind} {node}", flush=True)
                 if kind == "kill":
                     graph.kill(node)
@@ -82,13 +118,14 @@ def main() -> int:
         if graph.procs["learner"].poll() is None:  # time is up: let it finish the run
             print("soak time over; waiting for the run to finish", flush=True)
         code = graph.finish(timeout=args.minutes * 60 + 600)
-        graph.signal("sim", signal.SIGINT)
         assert code == 0, graph.tails()
-        assert_same_run(offline, graph.metrics(), offline_dir, graph.run_dir)
-    print(f"identical to the offline run: {epochs} epochs")
+        assert_same_run(reference, graph.metrics(), reference_dir, graph.run_dir)
+    print(f"identical to the {'offline' if sims == 1 else 'fault-free'} run: {epochs} epochs")
     for name, samples in rss.items():
-        if len(samples) > 5:
-            print(f"RSS {name}: {samples[2] / 1024:.0f} MiB -> {samples[-1] / 1024:.0f} MiB")
+        if len(samples) > 10:
+            warm = samples[len(samples) // 10]
+            print(f"RSS {name}: {warm / 1024:.0f} MiB after warm-up -> "
+                  f"{samples[-1] / 1024:.0f} MiB at the end ({len(samples)} samples)")  # fmt: skip
     return 0
 
 

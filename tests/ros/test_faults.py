@@ -106,13 +106,19 @@ def test_kill_and_restart_a_node_mid_epoch(graph, offline, node):
     graph.start(node, **({"resume": "true"} if node == "learner" else {}))
     print(f"\n{node} killed mid-epoch: moving again {_moving_again(graph, node, mark):.1f} s "
           "after its restart")  # fmt: skip
-    _finish_and_compare(graph, offline)
+    got = _finish_and_compare(graph, offline)
     if node == "learner":
         assert "learner restarted (" in graph.text("sim")[mark:], graph.tails()
     if node == "executor":
         assert "cannot continue attempt" in graph.text("sim"), graph.tails()
     if node == "sim":
-        assert "restarted epoch 1 from its boundary" in graph.text("learner"), graph.tails()
+        # The restarted sim runs epoch 1 from its boundary; whatever of the dead sim's attempt
+        # had reached the learner is discarded and said so (on a loaded machine the kill can
+        # land before the first chunk left: then there is nothing to discard).
+        assert "epoch 1, attempt" in graph.text("sim")[mark:], graph.tails()
+        discarded = sum(r["ros/steps_discarded"] for r in got)
+        logged = "restarted epoch 1 from its boundary" in graph.text("learner")
+        assert logged == (discarded > 0), (discarded, graph.tails())
 
 
 def test_kill_the_learner_during_its_update(graph, offline):
