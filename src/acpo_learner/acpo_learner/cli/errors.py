@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
+from collections.abc import Callable
 from typing import NoReturn
 
 USAGE = 2
@@ -26,6 +28,46 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+# ------------------------------------------------------------------ argument types
+def namespace_argument(text: str) -> str:
+    """An absolute, valid ROS namespace (``--namespace`` of the graph clients)."""
+    from rclpy.validate_namespace import validate_namespace
+
+    if not text.startswith("/"):
+        raise argparse.ArgumentTypeError(f"must be absolute (start with '/'), got {text!r}")
+    try:
+        validate_namespace(text)
+    except Exception as err:  # rclpy's InvalidNamespaceException
+        raise argparse.ArgumentTypeError(str(err).splitlines()[0]) from None
+    return text
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def seconds_argument(allow_zero: bool = True) -> Callable[[str], float]:
+    """A finite number of seconds, non-negative (or positive with ``allow_zero=False``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+            kind = "non-negative" if allow_zero else "positive"
+            raise argparse.ArgumentTypeError(f"must be a {kind} number of seconds, got {text!r}")
+        return value
+
+    return parse
 
 
 def exit_status(error: BaseException) -> int | None:

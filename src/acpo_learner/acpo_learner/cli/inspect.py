@@ -42,7 +42,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from acpo_learner.cli.errors import FAILURE, INTERRUPTED, USAGE, OneLineParser, report
+from acpo_learner.cli.errors import (
+    FAILURE,
+    INTERRUPTED,
+    USAGE,
+    OneLineParser,
+    namespace_argument,
+    positive_int,
+    report,
+    seconds_argument,
+)
 from acpo_msgs_py import DEFAULT_NAMESPACE, TOPICS, resolve
 
 PROG = "acpo-inspect"
@@ -679,42 +688,6 @@ def inspect_metrics(
 
 
 # ------------------------------------------------------------------ command line
-def _namespace(text: str) -> str:
-    from rclpy.validate_namespace import validate_namespace
-
-    if not text.startswith("/"):
-        raise argparse.ArgumentTypeError(f"must be absolute (start with '/'), got {text!r}")
-    try:
-        validate_namespace(text)
-    except Exception as err:  # rclpy's InvalidNamespaceException
-        raise argparse.ArgumentTypeError(str(err).splitlines()[0]) from None
-    return text
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _seconds_arg(allow_zero: bool) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-            kind = "non-negative" if allow_zero else "positive"
-            raise argparse.ArgumentTypeError(f"must be a {kind} number of seconds, got {text!r}")
-        return value
-
-    return parse
-
-
 def build_parser() -> OneLineParser:
     parser = OneLineParser(prog=PROG, description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -724,13 +697,13 @@ def build_parser() -> OneLineParser:
         sub.error = parser.error  # one line, exit 2, from every subcommand too
         sub.add_argument(
             "--namespace",
-            type=_namespace,
+            type=namespace_argument,
             default=DEFAULT_NAMESPACE,
             help=f"the graph's namespace (default {DEFAULT_NAMESPACE}, as acpo-stack's)",
         )
         sub.add_argument(
             "--timeout",
-            type=_seconds_arg(True),
+            type=seconds_argument(True),
             default=TIMEOUTS[name],
             metavar="S",
             help=f"give up after S s of waiting (default {TIMEOUTS[name]:g}; 0: wait forever)",
@@ -740,14 +713,14 @@ def build_parser() -> OneLineParser:
     command("list", "the namespace's topics, types, endpoints and QoS")
     echo = command("echo", "print a topic's messages, decoded")
     echo.add_argument("topic", help="contract key, name relative to the namespace, or absolute")
-    echo.add_argument("--count", type=_positive_int, help="stop after N messages")
+    echo.add_argument("--count", type=positive_int, help="stop after N messages")
     echo.add_argument("--raw", action="store_true", help="print rclpy's repr of each message")
     hz = command("hz", "the rate of a topic")
     hz.add_argument("topic", help="contract key, name relative to the namespace, or absolute")
-    hz.add_argument("--window", type=_positive_int, default=50, help="periods averaged")
-    hz.add_argument("--duration", type=_seconds_arg(False), metavar="S", help="stop after S s")
+    hz.add_argument("--window", type=positive_int, default=50, help="periods averaged")
+    hz.add_argument("--duration", type=seconds_argument(False), metavar="S", help="stop after S s")
     metrics = command("metrics", "a live table of the learner's epochs")
-    metrics.add_argument("--count", type=_positive_int, help="stop after N epochs")
+    metrics.add_argument("--count", type=positive_int, help="stop after N epochs")
     return parser
 
 

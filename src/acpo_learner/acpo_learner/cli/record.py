@@ -26,9 +26,7 @@ context and executor; :meth:`Recorder.finish` takes what is still queued and clo
 
 from __future__ import annotations
 
-import argparse
 import datetime
-import math
 import os
 import sys
 import threading
@@ -37,7 +35,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from acpo_learner.cli.errors import FAILURE, INTERRUPTED, USAGE, OneLineParser, report
+from acpo_learner.cli.errors import (
+    FAILURE,
+    INTERRUPTED,
+    USAGE,
+    OneLineParser,
+    namespace_argument,
+    report,
+    seconds_argument,
+)
 from acpo_msgs_py import DEFAULT_NAMESPACE, TOPICS, resolve
 
 PROG = "acpo-record"
@@ -293,28 +299,6 @@ class Recorder:
 
 
 # ------------------------------------------------------------------ command line
-def _namespace(text: str) -> str:
-    from rclpy.validate_namespace import validate_namespace
-
-    if not text.startswith("/"):
-        raise argparse.ArgumentTypeError(f"must be absolute (start with '/'), got {text!r}")
-    try:
-        validate_namespace(text)
-    except Exception as err:  # rclpy's InvalidNamespaceException
-        raise argparse.ArgumentTypeError(str(err).splitlines()[0]) from None
-    return text
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative number of seconds, got {text!r}")
-    return value
-
-
 def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog=PROG,
@@ -329,20 +313,20 @@ def build_parser() -> OneLineParser:
     )
     parser.add_argument(
         "--namespace",
-        type=_namespace,
+        type=namespace_argument,
         default=DEFAULT_NAMESPACE,
         help=f"the graph's namespace (default {DEFAULT_NAMESPACE}, as acpo-stack's)",
     )
     parser.add_argument(
         "--duration",
-        type=_seconds,
+        type=seconds_argument(True),
         default=0.0,
         metavar="S",
         help="stop after S s of recording (default 0: until Ctrl-C)",
     )
     parser.add_argument(
         "--timeout",
-        type=_seconds,
+        type=seconds_argument(True),
         default=TIMEOUT_S,
         metavar="S",
         help=f"give up after S s without a topic of the namespace (default {TIMEOUT_S:g}; "
