@@ -138,6 +138,7 @@ def test_ros_parameters_refuse_non_finite_values(context):
 
 def test_the_learner_node_does_not_configure_with_a_nan(tmp_path, context):
     from acpo_learner.nodes.learner_node import LearnerNode
+    from acpo_msgs_py.run import bring_up
 
     learner = LearnerNode(
         namespace="/nan",
@@ -151,6 +152,7 @@ def test_the_learner_node_does_not_configure_with_a_nan(tmp_path, context):
         ],
     )
     try:
+        assert not bring_up(learner)  # configure refuses the NaN
         assert learner.session is None
         assert not (tmp_path / "run").exists()
     finally:
@@ -160,6 +162,7 @@ def test_the_learner_node_does_not_configure_with_a_nan(tmp_path, context):
 def test_the_learner_node_does_not_configure_in_a_run_dir_in_use(tmp_path, context):
     from acpo_learner.nodes.learner_node import LearnerNode
     from acpo_learner.runner import RunDirLock
+    from acpo_msgs_py.run import bring_up
 
     (tmp_path / "run").mkdir()
     held = RunDirLock(tmp_path / "run")  # another trainer
@@ -175,6 +178,7 @@ def test_the_learner_node_does_not_configure_in_a_run_dir_in_use(tmp_path, conte
             ],
         )
         try:
+            assert not bring_up(learner)  # configure refuses the locked run dir
             assert learner.session is None
             assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
         finally:

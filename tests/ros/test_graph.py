@@ -25,6 +25,7 @@ from acpo_learner.nodes.stack import node_parameters, run_stack
 from acpo_learner.runner import RunConfig, latest_checkpoint, read_metrics, strip_timing, train
 from acpo_msgs_py import TOPICS, codec, resolve
 from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.run import bring_up
 
 TASK = "SafetyHalfCheetahVelocity-v1"
 
@@ -196,6 +197,7 @@ def test_topics_types_and_qos_match_the_contract_and_late_joiners_get_the_policy
     from safe_sim_bridge.sim_node import SimNode
 
     sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
+    assert bring_up(learner) and bring_up(sim)
     probe = rclpy.create_node("probe", context=context)
     executor = SingleThreadedExecutor(context=context)
     for node in (learner, sim, probe):
@@ -267,6 +269,7 @@ def test_services_answer_while_the_learner_updates(tmp_path, context):
         ),
         SimNode(parameter_overrides=overrides["sim"], namespace="/svc", context=context),
     ]
+    assert bring_up(nodes[0]) and bring_up(nodes[2])
     probe = rclpy.create_node("probe", context=context)
     client = probe.create_client(GetState, "/svc/acpo_learner/get_state")
     answers = []
@@ -304,6 +307,8 @@ def test_a_bad_parameter_leaves_the_nodes_unconfigured_without_crashing(tmp_path
         parameter_overrides=[*bad, Parameter("run_dir", value=str(tmp_path / "bad"))],
     )
     try:
+        assert sim.sim is None and learner.session is None  # nodes never start themselves
+        assert not bring_up(sim) and not bring_up(learner)  # the bad task: configure fails
         assert sim.sim is None and learner.session is None
     finally:
         sim.destroy_node()
@@ -344,6 +349,9 @@ def test_two_sims_feed_one_learner(tmp_path, context):
                 namespace=ns, context=context, parameter_overrides=exec_params, cli_args=remaps
             )
         )
+    for node in nodes:
+        if hasattr(node, "trigger_configure"):  # the lifecycle nodes: learner and sims
+            assert bring_up(node)
     executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
@@ -397,6 +405,7 @@ def test_learner_cleanup_then_configure_again_trains_to_the_end(tmp_path, contex
         return len([n for n, _ in info if n.startswith("/lc/")]), len(subs)
 
     try:
+        assert bring_up(nodes[2])  # the sim; the learner is driven by hand below
         assert learner.session is None
         bare = endpoints()  # the lifecycle node's own (transition_event)
         learner.trigger_configure()

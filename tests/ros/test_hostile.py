@@ -25,6 +25,7 @@ from acpo_learner.nodes.stack import node_parameters, run_stack
 from acpo_learner.runner import train
 from acpo_msgs_py import TOPICS, codec, resolve
 from acpo_msgs_py.qos import qos_for
+from acpo_msgs_py.run import bring_up
 from safe_sim_bridge.lockstep import new_incarnation
 from safe_sim_bridge.sim_node import SimNode
 
@@ -171,6 +172,8 @@ def test_a_settings_mismatch_is_an_error_naming_both_values_and_nothing_trains(
         PolicyExecutor(parameter_overrides=overrides["executor"], **kwargs),
         SimNode(parameter_overrides=overrides["sim"], **kwargs),
     ]
+    bring_up(learner)
+    bring_up(nodes[2])  # a mismatch is found after configure, on the first message
     probe_node = rclpy.create_node("probe", context=context)
     probe = Probe(probe_node)
     executor = SingleThreadedExecutor(context=context)
@@ -208,6 +211,7 @@ def test_the_sim_reports_its_wait_and_a_second_policy_publisher(tmp_path, contex
     kwargs = {"namespace": ns, "context": context}
     learner = LearnerNode(parameter_overrides=[*overrides["learner"], *timing], **kwargs)
     sim = SimNode(parameter_overrides=[*overrides["sim"], *timing], **kwargs)
+    assert bring_up(learner) and bring_up(sim)
     other = rclpy.create_node("impostor", namespace=ns, context=context)
     other.create_publisher(
         codec.message_class(TOPICS["policy"].msg_type), TOPICS["policy"].name, qos_for("policy")

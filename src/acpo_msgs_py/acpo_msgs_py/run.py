@@ -74,16 +74,24 @@ def spin_until(
     return done is not None and done.done()
 
 
-def run_node(
-    make_node: Callable[[], Any],
-    configured: Callable[[Any], bool] = lambda node: True,
-    args: list[str] | None = None,
-) -> int:
-    """Build the node, spin it until Ctrl-C/SIGTERM (or until its ``done`` future completes,
-    if it has one), then ``close()`` it (if it can) and shut down. Returns 1 without spinning
-    when ``configured(node)`` is False (an autostart whose configure failed: the log says
-    why), 2 when building the node raises ``ValueError`` or rclpy's ``ParameterException`` (a
-    bad parameter: one line on stderr)."""
+def bring_up(node: Any) -> bool:
+    """Configure, then activate a lifecycle node, as a lifecycle manager does at start-up
+    (the nodes never drive their own transitions). False when a transition failed (the node
+    logged why) and the node stays where it was."""
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+        return False
+    return node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+
+
+def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int:
+    """Build the node, bring a lifecycle node with ``autostart`` up (:func:`bring_up`: the
+    process is its own lifecycle manager), spin it until Ctrl-C/SIGTERM (or until its
+    ``done`` future completes, if it has one), then ``close()`` it (if it can) and shut down.
+    Returns 1 without spinning when bringing it up failed (the log says why), 2 when building
+    the node raises ``ValueError`` or rclpy's ``ParameterException`` (a bad parameter: one
+    line on stderr)."""
     rclpy.init(
         args=args if args is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
@@ -96,7 +104,7 @@ def run_node(
         return 2
     executor = SingleThreadedExecutor()
     try:
-        if not configured(node):
+        if getattr(getattr(node, "options", None), "autostart", False) and not bring_up(node):
             return 1
         executor.add_node(node)
         with StopOnSignal(executor) as stop:

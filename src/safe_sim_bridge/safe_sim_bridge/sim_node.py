@@ -5,8 +5,9 @@ A lifecycle node around :class:`~safe_sim_bridge.lockstep.LockstepSim`:
 * **configure** reads the parameters (the fields of :class:`SimConfig`, read-only: change them
   by cleanup + configure) and builds the vector env; **activate** starts the lock-step
   exchange; **deactivate** pauses it (incoming actions are refused and counted); **cleanup**
-  frees the env. ``autostart`` (default true) runs configure + activate at start-up, so a bare
-  ``ros2 run`` works.
+  frees the env. ``autostart`` (default true) has ``sim_node``'s main bring it up (configure
+  + activate) at start-up, so a bare ``ros2 run`` works; the node never drives its own
+  transitions (``acpo-stack`` and a lifecycle manager do).
 * subscribes ``executor/action`` (actions, and the executor's ``resync`` requests) and
   ``learner/policy`` (latched; verified like the executor does; :class:`PolicyFollower` decides
   which announcement is in force); publishes ``sim/observation``, ``sim/transitions``,
@@ -55,7 +56,9 @@ from safe_sim_bridge.lockstep import (
 class SimNodeOptions:
     """Node-level parameters of the sim node (beside :class:`SimConfig`)."""
 
-    autostart: bool = option(True, "configure and activate at start-up")
+    autostart: bool = option(
+        True, "configure and activate at start-up (sim_node's main does; acpo-stack always)"
+    )
     inspection: bool = option(True, "publish per-step sim/reward and sim/cost")
     resend_period: float = option(
         0.25,
@@ -108,9 +111,6 @@ class SimNode(LifecycleNode):
         self._timers: list[Any] = []
         self._status_pub = None
         self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
-        # A failed configure leaves the node unconfigured (and says why in the log).
-        if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            self.trigger_activate()
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -427,7 +427,7 @@ class SimNode(LifecycleNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(SimNode, lambda node: not node.options.autostart or node.sim is not None, args)
+    return run_node(SimNode, args)
 
 
 if __name__ == "__main__":

@@ -77,7 +77,9 @@ NOT_LEARNER = ("progress", "clip_actions")
 class LearnerNodeOptions:
     """Node-level parameters of the learner (beside the run and algorithm configs)."""
 
-    autostart: bool = option(True, "configure and activate at start-up")
+    autostart: bool = option(
+        True, "configure and activate at start-up (learner_node's main does; acpo-stack always)"
+    )
     num_sims: int = option(
         1,
         "sims feeding this learner (sim_id 0..num_sims-1); num_envs counts all their envs",
@@ -144,9 +146,6 @@ class LearnerNode(LifecycleNode):
         self._sub = None
         self._timer = None
         self._cleaned_up = False  # configure after a cleanup continues this process's run
-        # A failed configure leaves the node unconfigured (and says why in the log).
-        if self.options.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            self.trigger_activate()
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -480,9 +479,7 @@ class LearnerNode(LifecycleNode):
 
 def main(args: list[str] | None = None) -> int:
     # Spins until total_steps are trained (node.done); the update has its own thread.
-    return run_node(
-        LearnerNode, lambda node: not node.options.autostart or node.session is not None, args
-    )
+    return run_node(LearnerNode, args)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ from acpo_learner.nodes.learner_node import NOT_LEARNER, LearnerNode
 from acpo_learner.nodes.policy_executor import PolicyExecutor
 from acpo_learner.runner import RunConfig
 from acpo_msgs_py import DEFAULT_NAMESPACE
-from acpo_msgs_py.run import StopOnSignal, spin_until
+from acpo_msgs_py.run import StopOnSignal, bring_up, spin_until
 from safe_sim_bridge.sim_node import SimNode
 
 
@@ -102,6 +102,7 @@ def run_stack(
     overrides = node_parameters(run, algo_config)
     kwargs = {"namespace": namespace, "context": context}
     learner = LearnerNode(parameter_overrides=overrides["learner"], **kwargs)
+    bring_up(learner)  # acpo-stack is the lifecycle manager of its nodes
     # The lock-step pair runs without parameter services: every entity costs the Python
     # executor time on each wait, twice per vector step (bench/ros_throughput.py). Their
     # parameters are all read-only and mirrored by the learner's.
@@ -123,6 +124,7 @@ def run_stack(
         nodes.append(PolicyExecutor(parameter_overrides=overrides["executor"], **lean))
         sim = SimNode(parameter_overrides=overrides["sim"], **lean)
         nodes.append(sim)
+        bring_up(sim)
         for node in nodes:
             executor.add_node(node)
         if learner.session is None or sim.sim is None:
