@@ -326,9 +326,15 @@ def test_console_script_records_a_stack_and_finalises_the_bag_on_ctrl_c(tmp_path
         codec.decode_metrics(m)
         for m in bag.decoded(resolve("metrics", ns), TOPICS["metrics"].msg_type)
     ]
-    assert [m.epoch for m in metrics] == [r["epoch"] for r in records] == [1, 2]
-    for m, record in zip(metrics, records, strict=True):
-        assert m.values["episode/return"] == record["episode/return"]
+    assert [r["epoch"] for r in records] == [1, 2]
+    # A recorder in another process misses what the stack publishes before DDS has matched
+    # its new publishers with the recorder's subscriptions (as `ros2 bag record` would); on
+    # a loaded machine that can be both epochs' metrics (seen in CI). Whatever it recorded
+    # must be the run's: each metrics message equals the learner's record of its epoch. The
+    # in-process recorder (the tests above) gets exactly one per epoch.
+    by_epoch = {r["epoch"]: r for r in records}
+    for m in metrics:
+        assert m.values["episode/return"] == by_epoch[m.epoch]["episode/return"]
     assert bag.messages[resolve("policy", ns)] and bag.messages[resolve("observation", ns)]
 
 
