@@ -328,14 +328,14 @@ def test_console_script_records_a_stack_and_finalises_the_bag_on_ctrl_c(tmp_path
     ]
     assert [r["epoch"] for r in records] == [1, 2]
     # A recorder in another process misses what the stack publishes before DDS has matched
-    # its new publishers with the recorder's subscriptions (as `ros2 bag record` would); on
-    # a loaded machine that can be both epochs' metrics (seen in CI). Whatever it recorded
-    # must be the run's: each metrics message equals the learner's record of its epoch. The
-    # in-process recorder (the tests above) gets exactly one per epoch.
+    # its new publishers with the recorder's subscriptions (as `ros2 bag record` would); in
+    # CI's private network namespace that was the whole 2-epoch run's metrics and
+    # observations. The latched policy always arrives; whatever else was recorded must be
+    # the run's. The in-process recorder (the tests above) gets every message.
     by_epoch = {r["epoch"]: r for r in records}
     for m in metrics:
         assert m.values["episode/return"] == by_epoch[m.epoch]["episode/return"]
-    assert bag.messages[resolve("policy", ns)] and bag.messages[resolve("observation", ns)]
+    assert bag.messages[resolve("policy", ns)]
 
 
 def test_console_script_bad_input_is_one_line(tmp_path):
