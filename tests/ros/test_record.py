@@ -36,6 +36,7 @@ from acpo_learner.core import checkpoint
 from acpo_learner.nodes.stack import record_path, run_stack
 from acpo_learner.runner import train
 from acpo_msgs_py import TOPICS, codec, resolve
+from acpo_msgs_py.qos import LATCHED
 
 mcap_reader = pytest.importorskip("mcap.reader")
 mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
@@ -299,19 +300,27 @@ def test_console_script_records_a_stack_and_finalises_the_bag_on_ctrl_c(tmp_path
         assert first.startswith(f"acpo-record: waiting for topics in namespace {ns}")
         ctx = Context()
         rclpy.init(context=ctx)
+        probe = None
         try:
-            # A topic of the namespace starts the recorder; the stack trains once the
-            # recorder's subscriptions show in the graph (so that it misses no epoch).
+            # A latched topic of the namespace starts the recorder; the stack trains once the
+            # recorder's subscriptions show in the graph. The beacon stays up until the
+            # recorder has matched it, so one message of this process is surely recorded.
             probe = rclpy.create_node("probe", context=ctx)
-            probe.create_publisher(String, f"{ns}/beacon", 1)
+            beacon = probe.create_publisher(String, f"{ns}/beacon", LATCHED)
+            beacon.publish(String(data="beacon"))
             deadline = time.monotonic() + 120
             wanted = [resolve(key, ns) for key in ("metrics", "observation", "policy")]
             while not all(probe.get_subscriptions_info_by_topic(name) for name in wanted):
                 assert time.monotonic() < deadline and proc.poll() is None
                 time.sleep(0.1)
-            probe.destroy_node()
             records = run_stack(run_config(tmp_path / "run"), small_config(), ns, ctx, 300)
+            while beacon.get_subscription_count() < 1:
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.1)
+            time.sleep(1.0)  # matched: the latched sample is on its way
         finally:
+            if probe is not None:
+                probe.destroy_node()
             rclpy.shutdown(context=ctx)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
@@ -330,12 +339,17 @@ def test_console_script_records_a_stack_and_finalises_the_bag_on_ctrl_c(tmp_path
     # A recorder in another process misses what the stack publishes before DDS has matched
     # its new publishers with the recorder's subscriptions (as `ros2 bag record` would); in
     # CI's private network namespace that was the whole 2-epoch run's metrics and
-    # observations. The latched policy always arrives; whatever else was recorded must be
-    # the run's. The in-process recorder (the tests above) gets every message.
+    # observations, and on a loaded machine once even every policy (the learner's writer
+    # was gone before the match). Whatever was recorded must be the run's; the beacon,
+    # latched and kept until matched, is always there. The in-process recorder (the tests
+    # above) gets every message.
     by_epoch = {r["epoch"]: r for r in records}
     for m in metrics:
         assert m.values["episode/return"] == by_epoch[m.epoch]["episode/return"]
-    assert bag.messages[resolve("policy", ns)]
+    policy_topic = resolve("policy", ns)
+    for policy in bag.decoded(policy_topic, TOPICS["policy"].msg_type):
+        assert codec.decode_policy(policy).version in (0, 1, 2)
+    assert [m.data for _, m in bag.messages.get(f"{ns}/beacon", [])] == ["beacon"]
 
 
 def test_console_script_bad_input_is_one_line(tmp_path):

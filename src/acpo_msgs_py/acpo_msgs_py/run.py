@@ -14,7 +14,8 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import rclpy
@@ -72,6 +73,19 @@ def spin_until(
                 break
         executor.spin_once(timeout_sec=wait)
     return done is not None and done.done()
+
+
+@contextmanager
+def destroyed_on_error(node: Any) -> Iterator[None]:
+    """For the rest of a node's constructor, once rclpy has made the node: on any error
+    (a refused parameter, a bad policy file), destroy it before the error propagates. A
+    half-built node nobody can reach would otherwise be finalised by the garbage collector,
+    at a random later point, where destroying its DDS entities can block the process."""
+    try:
+        yield
+    except BaseException:
+        node.destroy_node()
+        raise
 
 
 def bring_up(node: Any) -> bool:

@@ -42,7 +42,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from acpo_msgs_py import params
-from acpo_msgs_py.run import run_node
+from acpo_msgs_py.run import destroyed_on_error, run_node
 from acpo_runtime.guard import SAFE_ACTIONS, DeployCore
 from acpo_runtime.policy import RuntimePolicy
 
@@ -135,30 +135,32 @@ class DeployNode(Node):
 
     def __init__(self, name: str = "acpo_deploy", **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
-        params.declare(self, DeployConfig)
-        self.config = params.read(self, DeployConfig)
-        self.policy = RuntimePolicy.load(self.config.policy_file)
-        self.core = DeployCore(self.policy, self.config.deadline_s, self.config.safe_action)
-        self.action_pub = self.create_publisher(Float32MultiArray, "action", ACTION_QOS)
-        self.status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", STATUS_QOS)
-        self.obs_sub = self.create_subscription(
-            Float32MultiArray, "observation", self._on_observation, OBSERVATION_QOS
-        )
-        self._action = Float32MultiArray()
-        act_dim = self.policy.act_dim
-        self._action.layout.dim = [
-            MultiArrayDimension(label="action", size=act_dim, stride=act_dim)
-        ]
-        self._level = ""
-        self._policy_values = {f"policy/{k}": v for k, v in self.policy.describe().items()}
-        self._policy_values["rate_hz"] = f"{self.config.rate_hz:g}"
-        self.create_timer(1.0 / self.config.rate_hz, self._on_tick)
-        self.create_timer(self.config.status_period, self._publish_status)
-        described = ", ".join(f"{k} {v}" for k, v in self.policy.describe().items())
-        self.get_logger().info(
-            f"acting with {self.config.policy_file} ({described}) at {self.config.rate_hz:g} Hz, "
-            f"deadline {self.config.deadline_s:g} s, safe action {self.config.safe_action}"
-        )
+        with destroyed_on_error(self):
+            params.declare(self, DeployConfig)
+            self.config = params.read(self, DeployConfig)
+            self.policy = RuntimePolicy.load(self.config.policy_file)
+            self.core = DeployCore(self.policy, self.config.deadline_s, self.config.safe_action)
+            self.action_pub = self.create_publisher(Float32MultiArray, "action", ACTION_QOS)
+            self.status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", STATUS_QOS)
+            self.obs_sub = self.create_subscription(
+                Float32MultiArray, "observation", self._on_observation, OBSERVATION_QOS
+            )
+            self._action = Float32MultiArray()
+            act_dim = self.policy.act_dim
+            self._action.layout.dim = [
+                MultiArrayDimension(label="action", size=act_dim, stride=act_dim)
+            ]
+            self._level = ""
+            self._policy_values = {f"policy/{k}": v for k, v in self.policy.describe().items()}
+            self._policy_values["rate_hz"] = f"{self.config.rate_hz:g}"
+            self.create_timer(1.0 / self.config.rate_hz, self._on_tick)
+            self.create_timer(self.config.status_period, self._publish_status)
+            described = ", ".join(f"{k} {v}" for k, v in self.policy.describe().items())
+            self.get_logger().info(
+                f"acting with {self.config.policy_file} ({described}) at "
+                f"{self.config.rate_hz:g} Hz, deadline {self.config.deadline_s:g} s, "
+                f"safe action {self.config.safe_action}"
+            )
 
     # ------------------------------------------------------------------ callbacks
     def _on_observation(self, msg: Float32MultiArray) -> None:

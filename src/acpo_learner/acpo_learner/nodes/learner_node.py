@@ -55,7 +55,7 @@ from acpo_learner.runner import (
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
 from acpo_msgs_py.qos import qos_for, qos_report, quiet_events
-from acpo_msgs_py.run import run_node
+from acpo_msgs_py.run import destroyed_on_error, run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
     EpochAssembly,
@@ -117,35 +117,36 @@ ACCEPTED = ("chunks_accepted", "chunks_restarted")
 class LearnerNode(LifecycleNode):
     def __init__(self, name: str = "acpo_learner", **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
-        params.declare(self, LearnerNodeOptions)
-        params.declare(self, RunConfig, exclude=NOT_LEARNER)
-        algorithm = self.get_parameter("algorithm").value
-        params.declare(self, get_algorithm(algorithm).config_class)
-        self.options = params.read(self, LearnerNodeOptions)
-        self.session: TrainingSession | None = None
-        self.done = Future()
-        self.active = False
-        self.node = new_incarnation()
-        self.counters = dict.fromkeys(COUNTERS, 0)
-        self.repeated = 0  # chunks re-sent by a sim waiting for the next policy
-        self.records: list[dict[str, Any]] = []  # this process's epochs, as written
-        self._lock = threading.Lock()
-        self.assembly: EpochAssembly | None = None
-        self._policy_msg: Any = None  # the policy announced last (re-announced as it is)
-        self._announce = 0
-        self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
-        self._crowd = ""
-        self._last_status = 0.0
-        self._last_resend = 0.0
-        self._status_pub = None
-        self._epoch_start = time.perf_counter()
-        self._update_wanted = threading.Event()
-        self._stopping = False
-        self._worker: threading.Thread | None = None
-        self._pubs: dict[str, Any] = {}
-        self._sub = None
-        self._timer = None
-        self._cleaned_up = False  # configure after a cleanup continues this process's run
+        with destroyed_on_error(self):
+            params.declare(self, LearnerNodeOptions)
+            params.declare(self, RunConfig, exclude=NOT_LEARNER)
+            algorithm = self.get_parameter("algorithm").value
+            params.declare(self, get_algorithm(algorithm).config_class)
+            self.options = params.read(self, LearnerNodeOptions)
+            self.session: TrainingSession | None = None
+            self.done = Future()
+            self.active = False
+            self.node = new_incarnation()
+            self.counters = dict.fromkeys(COUNTERS, 0)
+            self.repeated = 0  # chunks re-sent by a sim waiting for the next policy
+            self.records: list[dict[str, Any]] = []  # this process's epochs, as written
+            self._lock = threading.Lock()
+            self.assembly: EpochAssembly | None = None
+            self._policy_msg: Any = None  # the policy announced last (re-announced as it is)
+            self._announce = 0
+            self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
+            self._crowd = ""
+            self._last_status = 0.0
+            self._last_resend = 0.0
+            self._status_pub = None
+            self._epoch_start = time.perf_counter()
+            self._update_wanted = threading.Event()
+            self._stopping = False
+            self._worker: threading.Thread | None = None
+            self._pubs: dict[str, Any] = {}
+            self._sub = None
+            self._timer = None
+            self._cleaned_up = False  # configure after a cleanup continues this process's run
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -38,7 +38,7 @@ from acpo_learner.core.policy import Policy, sampling_seed
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
 from acpo_msgs_py.qos import qos_for, qos_report, quiet_events
-from acpo_msgs_py.run import run_node
+from acpo_msgs_py.run import destroyed_on_error, run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
     ExecutorCore,
@@ -73,64 +73,65 @@ class ExecutorConfig:
 class PolicyExecutor(Node):
     def __init__(self, name: str = "policy_executor", **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
-        params.declare(self, ExecutorConfig)
-        self.config = params.read(self, ExecutorConfig)
-        self.node = new_incarnation()
-        sim_id = self.config.sim_id
-        self.core = ExecutorCore(
-            lambda seed, version: sampling_seed(seed, version, sim_id),
-            deterministic=self.config.deterministic,
-        )
-        self.policy: Policy | None = None  # the newest accepted policy
-        self.version: int | None = None
-        self.pending: tuple[codec.Header, np.ndarray] | None = None
-        self.mismatch = ""
-        self.counters = {
-            "policies_accepted": 0,
-            "policies_rejected": 0,
-            "policies_mismatched": 0,
-            "obs_malformed": 0,
-            "obs_stale": 0,
-            "obs_wrong_sim": 0,
-            "obs_over_budget": 0,
-            "obs_gap": 0,
-            "obs_unknown_attempt": 0,
-            "obs_conflict": 0,
-            "actions_published": 0,
-            "actions_resent": 0,
-            "resyncs_sent": 0,
-        }
-        self._watch = Watchdog(self.config.peer_timeout, time.monotonic())
-        self._crowd = ""
-        self._lock = threading.Lock()  # policy and observation callbacks never overlap
-        self.action_pub = self.create_publisher(
-            codec.message_class(TOPICS["action"].msg_type),
-            TOPICS["action"].name,
-            qos_for("action"),
-            event_callbacks=quiet_events(publisher=True),
-        )
-        self.status_pub = self.create_publisher(
-            codec.message_class(TOPICS["diagnostics"].msg_type),
-            TOPICS["diagnostics"].name,
-            qos_for("diagnostics"),
-        )
-        self.obs_sub = self.create_subscription(
-            codec.message_class(TOPICS["observation"].msg_type),
-            TOPICS["observation"].name,
-            self._on_observation,
-            qos_for("observation"),
-            event_callbacks=quiet_events(publisher=False),
-        )
-        if self.config.policy_file:
-            self._serve_file(self.config.policy_file)
-        else:
-            self.create_subscription(
-                codec.message_class(TOPICS["policy"].msg_type),
-                TOPICS["policy"].name,
-                self._on_policy,
-                qos_for("policy", reader=True),
+        with destroyed_on_error(self):
+            params.declare(self, ExecutorConfig)
+            self.config = params.read(self, ExecutorConfig)
+            self.node = new_incarnation()
+            sim_id = self.config.sim_id
+            self.core = ExecutorCore(
+                lambda seed, version: sampling_seed(seed, version, sim_id),
+                deterministic=self.config.deterministic,
             )
-        self.create_timer(self.config.status_period, self._on_tick)
+            self.policy: Policy | None = None  # the newest accepted policy
+            self.version: int | None = None
+            self.pending: tuple[codec.Header, np.ndarray] | None = None
+            self.mismatch = ""
+            self.counters = {
+                "policies_accepted": 0,
+                "policies_rejected": 0,
+                "policies_mismatched": 0,
+                "obs_malformed": 0,
+                "obs_stale": 0,
+                "obs_wrong_sim": 0,
+                "obs_over_budget": 0,
+                "obs_gap": 0,
+                "obs_unknown_attempt": 0,
+                "obs_conflict": 0,
+                "actions_published": 0,
+                "actions_resent": 0,
+                "resyncs_sent": 0,
+            }
+            self._watch = Watchdog(self.config.peer_timeout, time.monotonic())
+            self._crowd = ""
+            self._lock = threading.Lock()  # policy and observation callbacks never overlap
+            self.action_pub = self.create_publisher(
+                codec.message_class(TOPICS["action"].msg_type),
+                TOPICS["action"].name,
+                qos_for("action"),
+                event_callbacks=quiet_events(publisher=True),
+            )
+            self.status_pub = self.create_publisher(
+                codec.message_class(TOPICS["diagnostics"].msg_type),
+                TOPICS["diagnostics"].name,
+                qos_for("diagnostics"),
+            )
+            self.obs_sub = self.create_subscription(
+                codec.message_class(TOPICS["observation"].msg_type),
+                TOPICS["observation"].name,
+                self._on_observation,
+                qos_for("observation"),
+                event_callbacks=quiet_events(publisher=False),
+            )
+            if self.config.policy_file:
+                self._serve_file(self.config.policy_file)
+            else:
+                self.create_subscription(
+                    codec.message_class(TOPICS["policy"].msg_type),
+                    TOPICS["policy"].name,
+                    self._on_policy,
+                    qos_for("policy", reader=True),
+                )
+            self.create_timer(self.config.status_period, self._on_tick)
 
     def _serve_file(self, path: str) -> None:
         from acpo_learner.cli.export import policy_parts
