@@ -1,4 +1,4 @@
-"""Throughput cost of recording: the composed stack with and without ``--record``.
+"""Throughput cost of recording (or of sim/image frames): the composed stack with it off and on.
 
 The same task, N and algorithm config, trained through ``run_stack`` (acpo-stack's graph in
 this process) with recording off and on, alternating (off, on, off, on, ... for
@@ -12,9 +12,13 @@ compiles the update.
 Recording adds work to the rollout's exchange only (one raw take and one write per message),
 so the update dilutes its cost in the training rate; the rollout ratio bounds it.
 
+``--what image`` measures the sim's rendered frames instead (``--image-period``, default 1 s,
+320x240): each frame is drawn in the sim's timer, holding the lock-step while it draws.
+
 Usage (pin it to a free core)::
 
     taskset -c 0 python bench/record_overhead.py --num-envs 8 --epochs 3 --steps-per-epoch 20000
+    taskset -c 0 python bench/record_overhead.py --what image --image-period 1 --epochs 3
 """
 
 from __future__ import annotations
@@ -39,8 +43,10 @@ from acpo_learner.nodes.stack import run_stack
 from acpo_learner.runner import RunConfig
 
 
-def one_run(args, cfg, record: bool) -> dict[str, float]:
-    run_dir = Path(tempfile.mkdtemp(prefix=f"record-bench-{'on' if record else 'off'}-"))
+def one_run(args, cfg, on: bool) -> dict[str, float]:
+    run_dir = Path(tempfile.mkdtemp(prefix=f"{args.what}-bench-{'on' if on else 'off'}-"))
+    record = on and args.what == "record"
+    images = {"image_period": args.image_period} if on and args.what == "image" else None
     run = RunConfig(
         task=args.task,
         algorithm=args.algorithm,
@@ -57,7 +63,7 @@ def one_run(args, cfg, record: bool) -> dict[str, float]:
     start, cpu = time.perf_counter(), time.process_time()
     try:
         records = run_stack(
-            run, cfg, "/record_bench", ctx, timeout_sec=7200, record=bag, recorded=counts
+            run, cfg, "/record_bench", ctx, 7200, record=bag, recorded=counts, sim_options=images
         )
     finally:
         rclpy.shutdown(context=ctx)
@@ -85,6 +91,8 @@ def main() -> None:
     parser.add_argument("--steps-per-epoch", type=int, default=20_000)
     parser.add_argument("--repetitions", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--what", choices=("record", "image"), default="record")
+    parser.add_argument("--image-period", type=float, default=1.0)
     parser.add_argument(
         "--warmup",
         type=lambda v: v.lower() in ("1", "true", "yes"),
@@ -99,28 +107,29 @@ def main() -> None:
     print(
         f"task {args.task}, {args.algorithm} (default config, steps_per_epoch "
         f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per run, "
-        f"{args.repetitions} repetitions, alternating off/on",
+        f"{args.repetitions} repetitions, {args.what} alternating off/on"
+        + (f" (image every {args.image_period} s)" if args.what == "image" else ""),
         flush=True,
     )
     if args.warmup:  # compiles the update (torch.compile) once, outside the measurements
         one_run(
             args,
             cls.config_class(steps_per_epoch=cfg.steps_per_epoch, total_steps=cfg.steps_per_epoch),
-            record=False,
+            on=False,
         )
     runs: dict[str, list[dict[str, float]]] = {"off": [], "on": []}
     for rep in range(args.repetitions):
         for mode in ("off", "on"):
-            result = one_run(args, cfg, record=mode == "on")
+            result = one_run(args, cfg, on=mode == "on")
             runs[mode].append(result)
             print(
-                f"rep {rep + 1} record {mode:>3}: {result['fps']:.1f} training steps/s (epochs "
-                f"{', '.join(f'{v:.1f}' for v in result['epoch_fps'])}), "
+                f"rep {rep + 1} {args.what} {mode:>3}: {result['fps']:.1f} training steps/s "
+                f"(epochs {', '.join(f'{v:.1f}' for v in result['epoch_fps'])}), "
                 f"{result['rollout_fps']:.0f} rollout steps/s, wall {result['wall_s']:.1f} s, "
                 f"CPU {result['cpu_us_per_step']:.0f} us/step"
                 + (
                     f", {result['messages']:.0f} messages, {result['bag_mb']:.1f} MB"
-                    if mode == "on"
+                    if mode == "on" and args.what == "record"
                     else ""
                 ),
                 flush=True,
@@ -130,7 +139,7 @@ def main() -> None:
         for mode, rs in runs.items()
     }
     print(
-        "| recording | training steps/s (each run) | mean | rollout steps/s (mean) "
+        f"| {args.what} | training steps/s (each run) | mean | rollout steps/s (mean) "
         "| process CPU us/step (each run) |"
     )
     print("|---|---|---|---|---|")

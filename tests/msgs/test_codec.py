@@ -1051,3 +1051,44 @@ def test_decoded_arrays_are_plain_float32_arrays():
     assert type(obs) is np.ndarray and obs.dtype == np.float32 and obs.flags.c_contiguous
     back = deserialize_message(serialize_message(msg), Float32MultiArray)
     assert isinstance(back.data, array.array) and back.data.typecode == "f"
+
+
+# ------------------------------------------------------------------ image (sim/image)
+def test_image_round_trip_keeps_every_pixel():
+    frame = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    msg = codec.encode_image(frame, frame_id="sim0/env0")
+    assert (msg.height, msg.width, msg.step, msg.encoding) == (5, 7, 21, "rgb8")
+    assert msg.header.frame_id == "sim0/env0" and msg.is_bigendian == 0
+    np.testing.assert_array_equal(codec.decode_image(msg), frame)
+
+
+def test_image_decoder_drops_row_padding():
+    frame = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    msg = codec.encode_image(frame)
+    padded = np.zeros((2, 12), np.uint8)  # step 12 > 3 * width: 3 padding bytes per row
+    padded[:, :9] = frame.reshape(2, 9)
+    msg.step, msg.data = 12, padded.tobytes()
+    np.testing.assert_array_equal(codec.decode_image(msg), frame)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"encoding": "bgr8"}, "encoding"),
+        ({"step": 2}, "step"),
+        ({"height": 3}, "data bytes"),
+        ({"width": 100_000, "height": 100_000, "step": 300_000}, "size"),
+    ],
+)
+def test_malformed_images_are_refused(change, match):
+    msg = codec.encode_image(np.zeros((2, 3, 3), np.uint8))
+    for field, value in change.items():
+        setattr(msg, field, value)
+    with pytest.raises(codec.MessageError, match=match):
+        codec.decode_image(msg)
+
+
+@pytest.mark.parametrize("frame", [np.zeros((2, 3), np.uint8), np.zeros((2, 3, 3), np.float32)])
+def test_only_rgb8_frames_are_encoded(frame):
+    with pytest.raises(codec.MessageError, match="uint8"):
+        codec.encode_image(frame)

@@ -21,6 +21,9 @@
     resend_period: 0.25
     peer_timeout: 10.0
     status_period: 1.0
+    image_period: 0.0
+    image_width: 320
+    image_height: 240
 
 /**/acpo_learner:
   ros__parameters:

@@ -1,7 +1,7 @@
 """Encode/decode pairs for every message kind of the graph (``docs/architecture.md`` §3).
 
-All messages are stock ``std_msgs`` / ``diagnostic_msgs`` types. An array message is
-self-describing:
+All messages are stock ``std_msgs`` / ``diagnostic_msgs`` / ``sensor_msgs`` types. An array
+message is self-describing:
 
 * ``layout.dim[0]`` is a **label header**, a size-1 outer axis whose label carries the integers
   that must not be rounded through float32, e.g.
@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
 SCHEMA = "acpo/2"
@@ -89,6 +90,7 @@ _MESSAGE_CLASSES = {
     "std_msgs/msg/Float32MultiArray": Float32MultiArray,
     "std_msgs/msg/UInt8MultiArray": UInt8MultiArray,
     "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
+    "sensor_msgs/msg/Image": Image,
 }
 
 
@@ -760,6 +762,44 @@ def decode_status(msg: Any) -> list[NodeStatus]:
             )
         )
     return out
+
+
+# ------------------------------------------------------------------ image (sim/image)
+IMAGE_ENCODING = "rgb8"
+MAX_IMAGE_PIXELS = 4096 * 4096
+
+
+def encode_image(frame: np.ndarray, stamp=None, frame_id: str = "") -> Image:
+    """A ``sensor_msgs/Image`` (``rgb8``, rows packed) of an ``(H, W, 3)`` uint8 frame."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise MessageError(
+            f"image: expected an (H, W, 3) uint8 frame, got {frame.dtype} {frame.shape}"
+        )
+    height, width, _ = frame.shape
+    msg = Image(height=height, width=width, encoding=IMAGE_ENCODING, is_bigendian=0)
+    msg.step = 3 * width
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.data = np.ascontiguousarray(frame).tobytes()
+    return msg
+
+
+def decode_image(msg: Any) -> np.ndarray:
+    """-> the ``(H, W, 3)`` uint8 frame of an ``rgb8`` Image (row padding in ``step`` allowed)."""
+    kind = "image"
+    if not isinstance(msg, Image):
+        raise MessageError(f"{kind}: expected sensor_msgs/Image")
+    if msg.encoding != IMAGE_ENCODING:
+        raise MessageError(f"{kind}: encoding {msg.encoding!r}, expected {IMAGE_ENCODING!r}")
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height * width > MAX_IMAGE_PIXELS or step < 3 * width:
+        raise MessageError(f"{kind}: bad size {width}x{height} or step {step}")
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    if data.size != height * step:
+        raise MessageError(f"{kind}: {data.size} data bytes, expected height*step {height * step}")
+    return data.reshape(height, step)[:, : 3 * width].reshape(height, width, 3).copy()
 
 
 # ------------------------------------------------------------------ policy

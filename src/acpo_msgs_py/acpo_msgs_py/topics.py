@@ -76,6 +76,13 @@ TOPICS: dict[str, Topic] = {
         "inspection",
         "one status 'acpo_learner/epoch' per epoch: every update() statistic",
     ),
+    "image": Topic(
+        "sim/image",
+        "sensor_msgs/msg/Image",
+        "sim -> anyone",
+        "inspection",
+        "env 0 rendered (rgb8), frame_id 'sim<id>/env0', every image_period s (off by default)",
+    ),
     # Absolute, as ROS tools expect: every node of every namespace reports here.
     "diagnostics": Topic(
         "/diagnostics",

@@ -296,7 +296,9 @@ class StepOutput(NamedTuple):
 
 
 class LockstepSim:
-    def __init__(self, config: SimConfig) -> None:
+    def __init__(self, config: SimConfig, render_size: tuple[int, int] | None = None) -> None:
+        """``render_size``: ``(width, height)`` of env 0's frames (``env.render_first()``),
+        None for a sim that does not render."""
         self.config = config
         # Sim j of several (equal num_envs) seeds its envs as indices j*N .. j*N+N-1.
         self.env = VectorEnv(
@@ -305,6 +307,7 @@ class LockstepSim:
             seed=config.seed,
             clip_actions=config.clip_actions,
             index_offset=config.sim_id * config.num_envs,
+            render_size=render_size,
         )
         self.node = new_incarnation()
         self.follower = PolicyFollower(lambda metadata: sim_mismatches(config, metadata))

@@ -11,7 +11,8 @@ A lifecycle node around :class:`~safe_sim_bridge.lockstep.LockstepSim`:
 * subscribes ``executor/action`` (actions, and the executor's ``resync`` requests) and
   ``learner/policy`` (latched; verified like the executor does; :class:`PolicyFollower` decides
   which announcement is in force); publishes ``sim/observation``, ``sim/transitions``,
-  ``sim/reward``, ``sim/cost`` and ``sim/episodes`` (topic names relative to the node's
+  ``sim/reward``, ``sim/cost``, ``sim/episodes`` and, with ``image_period`` > 0, env 0's
+  rendered frames on ``sim/image`` (``sensor_msgs/Image``) (topic names relative to the node's
   namespace, QoS from :mod:`acpo_msgs_py.qos`), and its status on ``/diagnostics`` every
   ``status_period``: what it waits for, WARN past ``peer_timeout`` or with a second publisher
   of the policy or of actions, ERROR while a policy's settings contradict its own.
@@ -34,7 +35,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
 from acpo_msgs_py.qos import LOCKSTEP_TOPICS, qos_for, qos_report, quiet_events
-from acpo_msgs_py.run import run_node
+from acpo_msgs_py.run import destroyed_on_error, run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
     Announcement,
@@ -68,6 +69,15 @@ class SimNodeOptions:
     )
     peer_timeout: float = peer_timeout_option()
     status_period: float = status_period_option()
+    image_period: float = option(
+        0.0,
+        "publish a rendered frame of env 0 on sim/image every this many seconds (0: off); "
+        "rendering reads the simulator and never changes the run, but it holds the lock-step "
+        "while it draws (bench/RESULTS.md)",
+        low=0.0,
+    )
+    image_width: int = option(320, "width of sim/image frames (pixels)", low=1)
+    image_height: int = option(240, "height of sim/image frames (pixels)", low=1)
 
 
 def announcement(msg: Any) -> Announcement:
@@ -84,45 +94,51 @@ ROLES = ("executor", "learner")
 class SimNode(LifecycleNode):
     def __init__(self, name: str = "sim_node", **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
-        params.declare(self, SimConfig)
-        params.declare(self, SimNodeOptions)
-        self.options = params.read(self, SimNodeOptions)
-        self.sim: LockstepSim | None = None
-        self.active = False
-        self.pending_policy: Announcement | None = None
-        self.counters = {
-            "actions_malformed": 0,
-            "policy_malformed": 0,
-            "policy_refused": 0,
-            "policy_mismatch": 0,
-            "actions_paused": 0,
-            "observations_resent": 0,
-            "chunks_resent": 0,
-        }
-        self._last_chunk: Any = None  # the epoch's last chunk, re-sent while waiting
-        self.mismatch = ""  # the settings disagreement that stops this sim, if any
-        self._last_publish = 0.0
-        self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
-        self._last_status = 0.0
-        self._crowd = ""  # the last second-publisher report
-        self._pubs: dict[str, Any] = {}
-        self._subs: list[Any] = []
-        self._alive_policy_writers: int | None = None  # from the policy's liveliness events
-        self._timers: list[Any] = []
-        self._status_pub = None
-        self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
+        with destroyed_on_error(self):
+            params.declare(self, SimConfig)
+            params.declare(self, SimNodeOptions)
+            self.options = params.read(self, SimNodeOptions)
+            self.sim: LockstepSim | None = None
+            self.active = False
+            self.pending_policy: Announcement | None = None
+            self.counters = {
+                "actions_malformed": 0,
+                "policy_malformed": 0,
+                "policy_refused": 0,
+                "policy_mismatch": 0,
+                "actions_paused": 0,
+                "observations_resent": 0,
+                "chunks_resent": 0,
+            }
+            self._last_chunk: Any = None  # the epoch's last chunk, re-sent while waiting
+            self.mismatch = ""  # the settings disagreement that stops this sim, if any
+            self._last_publish = 0.0
+            self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
+            self._last_status = 0.0
+            self._crowd = ""  # the last second-publisher report
+            self._pubs: dict[str, Any] = {}
+            self._subs: list[Any] = []
+            self._alive_policy_writers: int | None = None  # from the policy's liveliness events
+            self._timers: list[Any] = []
+            self._status_pub = None
+            self._last_image = 0.0
+            self._lock = threading.Lock()  # callbacks and lifecycle transitions never overlap
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             config = params.read(self, SimConfig)
-            self.sim = LockstepSim(config)
+            opts = self.options
+            size = (opts.image_width, opts.image_height) if opts.image_period > 0 else None
+            self.sim = LockstepSim(config, render_size=size)
         except (ValueError, KeyError, gymnasium.error.Error) as err:  # bad parameters/task
             self.get_logger().error(f"configure failed: {err}")
             return TransitionCallbackReturn.FAILURE
         keys = ["observation", "transitions", "episodes"]
         if self.options.inspection:
             keys += ["reward", "cost"]
+        if self.options.image_period > 0:
+            keys.append("image")
         for key in keys:
             msg_type = codec.message_class(TOPICS[key].msg_type)
             events = {"event_callbacks": quiet_events(True)} if key in LOCKSTEP_TOPICS else {}
@@ -152,7 +168,8 @@ class SimNode(LifecycleNode):
         ]
         # One timer: re-sends (an executor that joins late, a lost message must not stall the
         # lock-step), the watchdog and the status on /diagnostics.
-        periods = [p for p in (self.options.resend_period, self.options.status_period) if p > 0]
+        opts = self.options
+        periods = [p for p in (opts.resend_period, opts.status_period, opts.image_period) if p > 0]
         self._timers = [self.create_timer(min(periods), self._on_tick)]
         env = self.sim.env
         self.get_logger().info(
@@ -313,6 +330,9 @@ class SimNode(LifecycleNode):
             if now - self._last_status >= self.options.status_period:
                 self._last_status = now
                 self._report(now)
+            if "image" in self._pubs and now - self._last_image >= self.options.image_period:
+                self._last_image = now
+                self._publish_image()
 
     # ------------------------------------------------------------------ status
     def _waiting_for(self) -> str:
@@ -416,6 +436,19 @@ class SimNode(LifecycleNode):
             self.get_logger().info(
                 f"epoch of policy {version} complete; counters {self.all_counters()}"
             )
+
+    def _publish_image(self) -> None:
+        """Env 0's frame on ``sim/image``; a renderer that fails turns images off, once."""
+        sim = self.sim
+        try:
+            frame = sim.env.render_first()
+        except Exception as err:  # no GL here, say: the sim trains on without images
+            self.get_logger().error(f"sim/image off: rendering failed: {err}")
+            self.destroy_lifecycle_publisher(self._pubs.pop("image"))
+            return
+        stamp = self.get_clock().now().to_msg()
+        msg = codec.encode_image(frame, stamp, frame_id=f"sim{sim.config.sim_id}/env0")
+        self._pubs["image"].publish(msg)
 
     def _reject(self, counter: str, err: Exception) -> None:
         self.counters[counter] += 1

@@ -55,17 +55,24 @@ class VectorEnv:
         seed: int = 0,
         clip_actions: bool = True,
         index_offset: int = 0,
+        render_size: tuple[int, int] | None = None,
         **kwargs,
     ) -> None:
         """``index_offset``: global index of the first env, for reset seeds (several sims
-        feeding one learner seed their envs as one vector of all of them would)."""
+        feeding one learner seed their envs as one vector of all of them would).
+        ``render_size``: ``(width, height)`` of the frames :meth:`render_first` returns (env 0
+        is made with ``render_mode="rgb_array"``; rendering only reads the simulator state)."""
         if num_envs < 1:
             raise ValueError("num_envs must be at least 1")
         self.task, self.num_envs, self.seed = task, num_envs, seed
         self.index_offset = index_offset
         self.clip_actions = clip_actions
+        self.render_size = render_size
         self.envs = [
-            gymnasium.make(task, disable_env_checker=True, **kwargs) for _ in range(num_envs)
+            _rendering_env(task, render_size, kwargs)
+            if i == 0 and render_size is not None
+            else gymnasium.make(task, disable_env_checker=True, **kwargs)
+            for i in range(num_envs)
         ]
         space = self.envs[0].action_space
         self.obs_dim = int(np.prod(self.envs[0].observation_space.shape))
@@ -106,6 +113,35 @@ class VectorEnv:
             self._obs[i] = o
         return VectorStep(self._obs.copy(), next_obs, reward, cost, terminated, truncated)
 
+    def render_first(self) -> np.ndarray:
+        """A frame ``(height, width, 3)`` uint8 of env 0 (``render_size`` must have been given)."""
+        if self.render_size is None:
+            raise ValueError(f"{self.task}: no render_size was given, env 0 does not render")
+        return self.envs[0].render()
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def _rendering_env(task: str, size: tuple[int, int], kwargs: dict) -> gymnasium.Env:
+    """Env 0 of a vector that renders frames, or ValueError if ``task`` cannot."""
+    width, height = (int(v) for v in size)
+    if width < 1 or height < 1:
+        raise ValueError(f"render size must be positive, got {width}x{height}")
+    modes = _render_modes(task)
+    if "rgb_array" not in modes:
+        raise ValueError(f"task {task} cannot render frames (render modes: {list(modes)})")
+    options = {"render_mode": "rgb_array", "width": width, "height": height}
+    return gymnasium.make(task, disable_env_checker=True, **options, **kwargs)
+
+
+def _render_modes(task: str) -> list[str]:
+    """The render modes an env class declares in its ``metadata``."""
+    entry = gymnasium.spec(task).entry_point
+    if callable(entry):
+        cls = entry
+    else:
+        module, _, name = entry.partition(":")
+        cls = getattr(__import__(module, fromlist=[name]), name)
+    return list(getattr(cls, "metadata", {}).get("render_modes", []))

@@ -12,6 +12,10 @@ same context and executor, see :mod:`acpo_learner.cli.record`); ``--record true`
 ``<run-dir>/bags/rosbag2_YYYY_MM_DD-HH_MM_SS``. The bag is finalised when training ends or is
 interrupted. Recording changes nothing in the run (tests/ros/test_record.py).
 
+Watching: ``--image-period S`` has the sim publish a rendered frame of env 0 on ``sim/image``
+(``sensor_msgs/Image``) every S seconds, for rqt_image_view, RViz or Foxglove (and the bag).
+Rendering changes nothing in the run either (tests/ros/test_image.py).
+
 Executor: a ``SingleThreadedExecutor``. The learner trains on its own update thread, so
 message, parameter and lifecycle callbacks are served during an update (what a
 ``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
@@ -88,6 +92,7 @@ def run_stack(
     stop: StopOnSignal | None = None,
     record: str | os.PathLike | None = None,
     recorded: dict[str, int] | None = None,
+    sim_options: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Train through the composed graph; return the learner's per-epoch records.
 
@@ -97,9 +102,11 @@ def run_stack(
     checkpoints the last completed epoch and the records so far are returned. ``record``: a
     bag directory to record the namespace's topics into (:class:`acpo_learner.cli.record.
     Recorder`, on this executor), finalised on the way out, also after an error;
-    ``recorded`` (a dict) receives its message count per topic.
+    ``recorded`` (a dict) receives its message count per topic. ``sim_options``: more sim
+    node parameters (:class:`~safe_sim_bridge.sim_node.SimNodeOptions`, e.g. ``image_period``).
     """
     overrides = node_parameters(run, algo_config)
+    overrides["sim"] += _parameters(sim_options or {})
     kwargs = {"namespace": namespace, "context": context}
     learner = LearnerNode(parameter_overrides=overrides["learner"], **kwargs)
     bring_up(learner)  # acpo-stack is the lifecycle manager of its nodes
@@ -168,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--namespace", default=DEFAULT_NAMESPACE)
     pre.add_argument("--record", default=None)
+    pre.add_argument("--image-period", type=float, default=0.0)
     known, rest = pre.parse_known_args(cli_args)
     try:
         run, algo_config = train_cli.parse(rest, prog="acpo-stack")
@@ -183,7 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopOnSignal()
     try:
         with stop:
-            records = run_stack(run, algo_config, known.namespace, stop=stop, record=bag)
+            images = {"image_period": known.image_period} if known.image_period else {}
+            records = run_stack(
+                run, algo_config, known.namespace, stop=stop, record=bag, sim_options=images
+            )
     except ConfigureError as error:
         print(f"acpo-stack: error: {error}", file=sys.stderr)
         return 1

@@ -1,0 +1,104 @@
+"""Watching the robot: the sim node's ``sim/image`` (``sensor_msgs/Image`` of env 0).
+
+A small composed stack trains with images on and the recorder on its executor; the frames are
+read back from the bag with the independent ``mcap`` reader, and the run still equals the
+offline runner's: rendering only reads the simulator. A task that cannot render is refused at
+configure with its name. Nothing is asserted about how long anything takes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from test_graph import assert_same_run, run_config, small_config
+from test_record import Bag
+
+from acpo_learner.nodes.stack import ConfigureError, run_stack
+from acpo_learner.runner import train
+from acpo_msgs_py import TOPICS, codec, resolve
+from acpo_msgs_py.run import bring_up
+from safe_sim_bridge.sim_node import SimNode
+
+NAMESPACE = f"/image_{os.getpid()}"
+WIDTH, HEIGHT = 64, 48
+IMAGES = {"image_period": 0.2, "image_width": WIDTH, "image_height": HEIGHT}
+
+
+@pytest.fixture(scope="module")
+def watched(tmp_path_factory):
+    """One small run with images and recording on: (records, run dir, bag)."""
+    base = tmp_path_factory.mktemp("image")
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        records = run_stack(
+            run_config(base / "run"),
+            small_config(),
+            NAMESPACE,
+            ctx,
+            timeout_sec=300,
+            record=base / "run" / "bag",
+            sim_options=IMAGES,
+        )
+    finally:
+        rclpy.shutdown(context=ctx)
+    return records, base / "run", Bag(base / "run" / "bag")
+
+
+def test_images_do_not_change_the_run(watched, tmp_path):
+    records, run_dir, _ = watched
+    offline = train(run_config(tmp_path / "offline"), small_config())
+    assert_same_run(offline, records, tmp_path / "offline", run_dir)
+
+
+def test_frames_are_rgb8_images_of_env_0_that_ros_tools_read(watched):
+    _, _, bag = watched
+    topic = resolve("image", NAMESPACE)
+    messages = bag.decoded(topic, TOPICS["image"].msg_type)
+    assert len(messages) >= 2, f"{len(messages)} frames recorded on {topic}"
+    frames = [codec.decode_image(m) for m in messages]
+    assert all(f.shape == (HEIGHT, WIDTH, 3) for f in frames)
+    assert all(m.header.frame_id == "sim0/env0" and m.encoding == "rgb8" for m in messages)
+    assert max(float(f.std()) for f in frames) > 0  # a drawn scene, not a blank buffer
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in messages]
+    assert stamps == sorted(stamps)
+    # The cheetah moves between frames (and the camera tracks it over a textured floor).
+    assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(frames))
+    topics = bag.metadata["rosbag2_bagfile_information"]["topics_with_message_count"]
+    listed = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in topics}
+    assert listed[topic] == "sensor_msgs/msg/Image"
+
+
+def test_a_task_that_cannot_render_is_refused_at_configure(context):
+    node = SimNode(
+        parameter_overrides=[
+            rclpy.parameter.Parameter("task", value="SafetyToyBudget-v0"),
+            rclpy.parameter.Parameter("num_envs", value=2),
+            rclpy.parameter.Parameter("steps_per_epoch", value=200),
+            rclpy.parameter.Parameter("image_period", value=0.5),
+        ],
+        namespace=NAMESPACE,
+        context=context,
+    )
+    try:
+        bring_up(node)
+        assert node.sim is None  # configure failed, with the reason in the log
+    finally:
+        node.destroy_node()
+
+
+def test_the_stack_says_which_node_failed(tmp_path, context):
+    with pytest.raises(ConfigureError, match="failed to configure"):
+        run_stack(
+            run_config(tmp_path / "run", task="SafetyToyBudget-v0"),
+            small_config(),
+            NAMESPACE + "_toy",
+            context,
+            timeout_sec=60,
+            sim_options={"image_period": 0.5},
+        )
