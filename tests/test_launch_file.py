@@ -38,6 +38,8 @@ ARGUMENTS = (
     "num_envs",
     "seed",
     "run_dir",
+    "image_period",
+    "record",
 )
 
 
@@ -85,18 +87,21 @@ def test_defines_generate_launch_description() -> None:
 
 def test_nodes_are_installed_executables_under_the_parameter_file_names() -> None:
     """Every ``Node(package=..., executable=...)`` is a console script of that package's
-    setup.py, and its ``name`` is a node name the parameter file has a section for."""
+    setup.py, and the name of each training node is one the parameter file has a section for
+    (the recorder, ``record:=...``, takes no parameters)."""
     nodes = calls(tree(), "Node")
     started = {
         (keyword(n, "package"), keyword(n, "executable"), keyword(n, "name")) for n in nodes
     }
-    assert started == {role[:3] for role in ROLES.values()}
+    recorder = ("acpo_learner", "acpo-record", "recorder")
+    assert started == {role[:3] for role in ROLES.values()} | {recorder}
     for package, executable, _name in started:
         assert executable in console_scripts(package), f"{package} has no {executable}"
     keys = set(yaml.safe_load(PARAMS.read_text()))
     assert {role[3] for role in ROLES.values()} <= keys
     for node in nodes:
-        assert keyword(node, "parameters") is not None
+        if keyword(node, "name") != "recorder":
+            assert keyword(node, "parameters") is not None
 
 
 def test_declares_the_documented_arguments() -> None:
@@ -107,7 +112,7 @@ def test_declares_the_documented_arguments() -> None:
     assert set(ARGUMENTS) <= set(declared)
     assert declared["namespace"] == "/acpo"
     assert declared["num_sims"] == "1"
-    for name in ("task", "num_envs", "seed", "run_dir", "algorithm", "params_file"):
+    for name in ("task", "num_envs", "seed", "run_dir", "algorithm", "params_file", "record"):
         assert declared[name] == "", f"{name}: empty default keeps the params_file value"
 
 
@@ -177,7 +182,7 @@ def load_with_stub_launch(monkeypatch):
 def graph(monkeypatch, **arguments) -> list:
     module = load_with_stub_launch(monkeypatch)
     context = {name: "" for name in module.OVERRIDES}
-    context.update(namespace="/acpo", num_sims="1", algorithm="", params_file="")
+    context.update(namespace="/acpo", num_sims="1", algorithm="", params_file="", record="")
     context.update({k: str(v) for k, v in arguments.items()})
     return module._graph(context)
 
@@ -289,3 +294,34 @@ def test_workflow_installs_requirements_and_smoke_tests_the_launch(workflow: dic
         "checkpoints/latest.json",
     ):
         assert command in scripts, command
+
+
+def test_image_period_reaches_every_sim_as_a_float(monkeypatch) -> None:
+    nodes = [n.kwargs for n in graph(monkeypatch, num_sims=2, image_period="0.5")]
+    sims = [n for n in nodes if n["name"] == "sim_node"]
+    assert len(sims) == 2 and all(n["parameters"][1]["image_period"] == 0.5 for n in sims)
+    assert all("image_period" not in n["parameters"][1] for n in nodes if n not in sims)
+
+
+@pytest.mark.parametrize("value", ["", "false"])
+def test_no_recorder_unless_asked(monkeypatch, value) -> None:
+    nodes = [n.kwargs for n in graph(monkeypatch, record=value)]
+    assert [n["name"] for n in nodes] == ["acpo_learner", "sim_node", "policy_executor"]
+
+
+def test_record_true_runs_acpo_record_into_the_run_directory(monkeypatch) -> None:
+    nodes = [n.kwargs for n in graph(monkeypatch, record="true", run_dir="runs/hc", num_sims=2)]
+    (recorder,) = [n for n in nodes if n["name"] == "recorder"]
+    assert recorder["package"] == "acpo_learner"
+    assert recorder["executable"] in console_scripts("acpo_learner")
+    output, namespace = recorder["arguments"][1], recorder["arguments"][3]
+    assert recorder["arguments"][0::2] == ["--output", "--namespace"]
+    assert re.fullmatch(r"runs/hc/bags/rosbag2_\d{4}_\d\d_\d\d-\d\d_\d\d_\d\d", output)
+    assert namespace == "/acpo"  # the root: the sims' sub-namespaces are recorded too
+    # Without run_dir: the params file's.
+    nodes = [n.kwargs for n in graph(monkeypatch, record="true")]
+    (recorder,) = [n for n in nodes if n["name"] == "recorder"]
+    assert recorder["arguments"][1].startswith("runs/default/bags/rosbag2_")
+    nodes = [n.kwargs for n in graph(monkeypatch, record="my/bag")]
+    (recorder,) = [n for n in nodes if n["name"] == "recorder"]
+    assert recorder["arguments"][1] == "my/bag"

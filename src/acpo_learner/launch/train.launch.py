@@ -16,6 +16,14 @@ Arguments (an empty value keeps what ``params_file`` says):
   params_file      parameter YAML (keys ``/**/sim_node``, ``/**/acpo_learner``,
                    ``/**/policy_executor``)
   task, num_envs, seed, run_dir, steps_per_epoch, total_steps
+  image_period     seconds between the sims' rendered frames of env 0 on ``sim/image``
+                   (``sensor_msgs/Image``; 0, the default, for none)
+  record           ``true``: also run ``acpo-record`` on the namespace, into
+                   ``<run_dir>/bags/rosbag2_YYYY_MM_DD-HH_MM_SS``; a path: into that bag
+                   directory; empty or ``false`` (default): no recording. The recorder starts
+                   with the graph: it has the latched policy, and every message from when
+                   its subscriptions matched (on a slow start, the first steps may be missing;
+                   ``acpo-stack --record`` records in-process, from the first message).
 
 num_sims: ``1`` (the default) puts the learner, sim and executor together in ``<namespace>``.
 ``K`` > 1 starts one learner in ``<namespace>`` (``num_sims: K``) and K sim + executor pairs in
@@ -29,6 +37,8 @@ and the learner leaves a checkpoint of its last completed epoch in its run direc
 """
 
 from __future__ import annotations
+
+import time
 
 import yaml
 from launch import LaunchContext, LaunchDescription
@@ -45,8 +55,10 @@ OVERRIDES = {
     "steps_per_epoch": ("sim", "learner", "executor"),
     "total_steps": ("learner",),
     "run_dir": ("learner",),
+    "image_period": ("sim",),
 }
 INTEGERS = ("num_envs", "seed", "steps_per_epoch", "total_steps")
+FLOATS = ("image_period",)
 
 
 def _argument(context: LaunchContext, name: str) -> str:
@@ -98,7 +110,9 @@ def _graph(context: LaunchContext) -> list:
     for name in OVERRIDES:
         text = _argument(context, name)
         if text:
-            given[name] = int(text) if name in INTEGERS else text
+            given[name] = (
+                int(text) if name in INTEGERS else float(text) if name in FLOATS else text
+            )
     per_node = {node: {} for node in ("sim", "learner", "executor")}
     for name, value in given.items():
         for node in OVERRIDES[name]:
@@ -143,7 +157,7 @@ def _graph(context: LaunchContext) -> list:
             )
             for i in range(num_sims)
         ]
-    actions = [learner]
+    actions = [learner, *_recorder(context, namespace, params_file, given)]
     for ns, sim_id, sim_values, executor_values, remappings in pairs:
         actions += [
             Node(
@@ -166,6 +180,25 @@ def _graph(context: LaunchContext) -> list:
             ),
         ]
     return actions
+
+
+def _recorder(context: LaunchContext, namespace: str, params_file: str, given: dict) -> list:
+    """``record``: an ``acpo-record`` process on the namespace, or nothing."""
+    value = _argument(context, "record")
+    if value.lower() in ("", "false", "0", "no", "off"):
+        return []
+    if value.lower() in ("true", "1", "yes", "on"):
+        run_dir = given.get("run_dir") or _learner_parameters(params_file).get("run_dir", "runs")
+        value = f"{run_dir}/bags/{time.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')}"
+    return [
+        Node(
+            package="acpo_learner",
+            executable="acpo-record",
+            name="recorder",
+            arguments=["--output", value, "--namespace", namespace],
+            output="screen",
+        )
+    ]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -194,5 +227,13 @@ def generate_launch_description() -> LaunchDescription:
             "steps_per_epoch", default_value="", description="env steps per epoch (all nodes)"
         ),
         DeclareLaunchArgument("total_steps", default_value="", description="learner budget"),
+        DeclareLaunchArgument(
+            "image_period", default_value="", description="s between sim/image frames (0: off)"
+        ),
+        DeclareLaunchArgument(
+            "record",
+            default_value="",
+            description="true: record the namespace to <run_dir>/bags/; a path: that bag",
+        ),
     ]
     return LaunchDescription([*arguments, OpaqueFunction(function=_graph)])
