@@ -14,9 +14,8 @@ import os
 import numpy as np
 import pytest
 import rclpy
-from rclpy.context import Context
 from test_graph import assert_same_run, run_config, small_config
-from test_record import Bag
+from test_record import recorded_run
 
 from acpo_learner.nodes.stack import ConfigureError, run_stack
 from acpo_learner.runner import train
@@ -33,21 +32,7 @@ IMAGES = {"image_period": 0.2, "image_width": WIDTH, "image_height": HEIGHT}
 def watched(tmp_path_factory):
     """One small run with images and recording on: (records, run dir, bag)."""
     base = tmp_path_factory.mktemp("image")
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        records = run_stack(
-            run_config(base / "run"),
-            small_config(),
-            NAMESPACE,
-            ctx,
-            timeout_sec=300,
-            record=base / "run" / "bag",
-            sim_options=IMAGES,
-        )
-    finally:
-        rclpy.shutdown(context=ctx)
-    return records, base / "run", Bag(base / "run" / "bag")
+    return recorded_run(base, NAMESPACE, sim_options=IMAGES)[:3]
 
 
 def test_images_do_not_change_the_run(watched, tmp_path):

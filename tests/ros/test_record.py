@@ -94,10 +94,9 @@ class Bag:
         return [to_rclpy(m, cls) for _, m in self.messages.get(topic, [])]
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    """One small run with recording on: (records, run dir, bag, recorder's counts)."""
-    base = tmp_path_factory.mktemp("record")
+def recorded_run(base: Path, namespace: str, **kwargs: Any) -> tuple:
+    """A small composed run with recording on, in its own context: (records, run dir, bag,
+    recorder's counts); ``kwargs`` go to ``run_stack``."""
     ctx = Context()
     rclpy.init(context=ctx)
     counts: dict[str, int] = {}
@@ -105,15 +104,22 @@ def recorded(tmp_path_factory):
         records = run_stack(
             run_config(base / "run"),
             small_config(),
-            NAMESPACE,
+            namespace,
             ctx,
             timeout_sec=300,
             record=base / "run" / "bag",
             recorded=counts,
+            **kwargs,
         )
     finally:
         rclpy.shutdown(context=ctx)
     return records, base / "run", Bag(base / "run" / "bag"), counts
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """One small run with recording on: (records, run dir, bag, recorder's counts)."""
+    return recorded_run(tmp_path_factory.mktemp("record"), NAMESPACE)
 
 
 def test_recording_does_not_change_the_run(recorded, tmp_path):
