@@ -12,6 +12,7 @@ import json
 import py_compile
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -89,7 +90,7 @@ def test_nodes_are_installed_executables_under_the_parameter_file_names() -> Non
     """Every ``Node(package=..., executable=...)`` is a console script of that package's
     setup.py, and the name of each training node is one the parameter file has a section for
     (the recorder, ``record:=...``, takes no parameters)."""
-    nodes = calls(tree(), "Node")
+    nodes = calls(tree(), "Node") + calls(tree(), "LifecycleNode")
     started = {
         (keyword(n, "package"), keyword(n, "executable"), keyword(n, "name")) for n in nodes
     }
@@ -144,6 +145,16 @@ def load_with_stub_launch(monkeypatch):
         def __init__(self, *args, **kwargs):
             self.args, self.kwargs = args, kwargs
 
+    class Node(Recorded):
+        pass
+
+    class LifecycleNode(Node):
+        pass
+
+    class Matcher:  # launch.events.matches_action(action): which action an event is for
+        def __init__(self, action):
+            self.action = action
+
     class LaunchConfiguration:
         def __init__(self, name):
             self.name = name
@@ -161,15 +172,26 @@ def load_with_stub_launch(monkeypatch):
     stubs = {
         "launch": {"LaunchContext": dict, "LaunchDescription": Recorded},
         "launch.actions": {
-            name: Recorded for name in ("DeclareLaunchArgument", "OpaqueFunction", "Shutdown")
+            name: Recorded
+            for name in (
+                "DeclareLaunchArgument",
+                "EmitEvent",
+                "LogInfo",
+                "OpaqueFunction",
+                "RegisterEventHandler",
+                "Shutdown",
+            )
         },
+        "launch.events": {"matches_action": Matcher},
         "launch.substitutions": {
             "LaunchConfiguration": LaunchConfiguration,
         },
-        "launch_ros.actions": {"Node": Recorded},
+        "launch_ros.actions": {"Node": Node, "LifecycleNode": LifecycleNode},
+        "launch_ros.event_handlers": {"OnStateTransition": Recorded},
+        "launch_ros.events.lifecycle": {"ChangeState": Recorded},
         "launch_ros.substitutions": {"FindPackageShare": FindPackageShare},
     }
-    for name, attrs in {"launch_ros": {}, **stubs}.items():
+    for name, attrs in {"launch_ros": {}, "launch_ros.events": {}, **stubs}.items():
         module = types.ModuleType(name)
         module.__dict__.update(attrs)
         monkeypatch.setitem(sys.modules, name, module)
@@ -179,12 +201,19 @@ def load_with_stub_launch(monkeypatch):
     return module
 
 
-def graph(monkeypatch, **arguments) -> list:
+def launched(monkeypatch, **arguments) -> tuple[Any, list]:
+    """(the stubbed launch module, every action ``_graph`` returns)."""
     module = load_with_stub_launch(monkeypatch)
     context = {name: "" for name in module.OVERRIDES}
     context.update(namespace="/acpo", num_sims="1", algorithm="", params_file="", record="")
     context.update({k: str(v) for k, v in arguments.items()})
-    return module._graph(context)
+    return module, module._graph(context)
+
+
+def graph(monkeypatch, **arguments) -> list:
+    """The processes ``_graph`` starts (its Node and LifecycleNode actions), in order."""
+    module, actions = launched(monkeypatch, **arguments)
+    return [a for a in actions if isinstance(a, module.Node)]
 
 
 def test_one_sim_puts_the_three_nodes_in_the_namespace(monkeypatch) -> None:
@@ -197,13 +226,20 @@ def test_one_sim_puts_the_three_nodes_in_the_namespace(monkeypatch) -> None:
     learner, sim, _ = nodes
     assert learner["parameters"][1]["task"] == sim["parameters"][1]["task"]
     assert learner["parameters"][1]["num_sims"] == 1 and sim["parameters"][1]["sim_id"] == 0
+    assert learner["parameters"][1]["autostart"] is False  # the launch brings them up
+    assert sim["parameters"][1]["autostart"] is False
 
 
 def test_several_sims_feed_one_learner_over_remapped_topics(monkeypatch) -> None:
     nodes = [n.kwargs for n in graph(monkeypatch, num_sims=2, num_envs=8, steps_per_epoch=2000)]
     learner, *pairs = nodes
     assert learner["namespace"] == "/acpo"
-    assert learner["parameters"][1] == {"num_envs": 8, "steps_per_epoch": 2000, "num_sims": 2}
+    assert learner["parameters"][1] == {
+        "num_envs": 8,
+        "steps_per_epoch": 2000,
+        "num_sims": 2,
+        "autostart": False,
+    }
     assert [(n["name"], n["namespace"]) for n in pairs] == [
         ("sim_node", "/acpo/sim_0"),
         ("policy_executor", "/acpo/sim_0"),
@@ -211,7 +247,12 @@ def test_several_sims_feed_one_learner_over_remapped_topics(monkeypatch) -> None
         ("policy_executor", "/acpo/sim_1"),
     ]
     for i, (sim, executor) in enumerate(zip(pairs[::2], pairs[1::2], strict=True)):
-        assert sim["parameters"][1] == {"num_envs": 4, "steps_per_epoch": 1000, "sim_id": i}
+        assert sim["parameters"][1] == {
+            "num_envs": 4,
+            "steps_per_epoch": 1000,
+            "sim_id": i,
+            "autostart": False,
+        }
         assert executor["parameters"][1] == {"steps_per_epoch": 1000, "sim_id": i}
         remaps = dict(sim["remappings"])
         assert remaps == {
@@ -325,3 +366,45 @@ def test_record_true_runs_acpo_record_into_the_run_directory(monkeypatch) -> Non
     nodes = [n.kwargs for n in graph(monkeypatch, record="my/bag")]
     (recorder,) = [n for n in nodes if n["name"] == "recorder"]
     assert recorder["arguments"][1] == "my/bag"
+
+
+def test_the_launch_is_the_lifecycle_manager_of_the_learner_and_the_sims(monkeypatch) -> None:
+    """Each lifecycle node is started with a configure event for it, an activate event once it
+    has gone configuring -> inactive, and a shutdown if it went configuring -> unconfigured
+    (a failed configure); the executors are plain nodes."""
+    from lifecycle_msgs.msg import Transition
+
+    module, actions = launched(monkeypatch, num_sims=2)
+    lifecycle = [a for a in actions if isinstance(a, module.LifecycleNode)]
+    assert [(n.kwargs["name"], n.kwargs["namespace"]) for n in lifecycle] == [
+        ("acpo_learner", "/acpo"),
+        ("sim_node", "/acpo/sim_0"),
+        ("sim_node", "/acpo/sim_1"),
+    ]
+    emitted = [a.kwargs["event"] for a in actions if "event" in a.kwargs]
+    handlers = [
+        a.args[0].kwargs
+        for a in actions
+        if a.args and "target_lifecycle_node" in getattr(a.args[0], "kwargs", {})
+    ]
+    for node in lifecycle:
+        configure = [
+            e.kwargs["transition_id"]
+            for e in emitted
+            if e.kwargs["lifecycle_node_matcher"].action is node
+        ]
+        assert configure == [Transition.TRANSITION_CONFIGURE]
+        mine = {h["goal_state"]: h for h in handlers if h["target_lifecycle_node"] is node}
+        assert set(mine) == {"inactive", "unconfigured"}
+        assert all(h["start_state"] == "configuring" for h in mine.values())
+        (activate,) = mine["inactive"]["entities"]
+        assert activate.kwargs["event"].kwargs["transition_id"] == Transition.TRANSITION_ACTIVATE
+        assert activate.kwargs["event"].kwargs["lifecycle_node_matcher"].action is node
+        assert any("reason" in e.kwargs for e in mine["unconfigured"]["entities"])  # Shutdown
+        # The node comes after its handlers and before its configure event.
+        at = actions.index(node)
+        assert actions[at + 1].kwargs["event"].kwargs["transition_id"] == (
+            Transition.TRANSITION_CONFIGURE
+        )
+    executors = [a for a in actions if isinstance(a, module.Node) and a not in lifecycle]
+    assert {n.kwargs["name"] for n in executors} == {"policy_executor"}

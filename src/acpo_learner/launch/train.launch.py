@@ -32,8 +32,11 @@ num_sims: ``1`` (the default) puts the learner, sim and executor together in ``<
 ``<namespace>/sim/transitions`` and their policy subscription onto ``<namespace>/learner/policy``.
 The same layout runs across machines (same ROS_DOMAIN_ID, discovery between the hosts).
 
-The launch shuts down when the learner exits (``total_steps`` trained); Ctrl-C stops all nodes,
-and the learner leaves a checkpoint of its last completed epoch in its run directory.
+The launch is the lifecycle manager of the learner and the sims (``launch_ros`` lifecycle
+events; the nodes' own ``autostart`` is off): it configures each one when its process is up and
+activates it once it is configured; a node that fails to configure ends the launch. The launch
+shuts down when the learner exits (``total_steps`` trained); Ctrl-C stops all nodes, and the
+learner leaves a checkpoint of its last completed epoch in its run directory.
 """
 
 from __future__ import annotations
@@ -42,10 +45,21 @@ import time
 
 import yaml
 from launch import LaunchContext, LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
+from launch.actions import (
+    DeclareLaunchArgument,
+    EmitEvent,
+    LogInfo,
+    OpaqueFunction,
+    RegisterEventHandler,
+    Shutdown,
+)
+from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
 from launch_ros.substitutions import FindPackageShare
+from lifecycle_msgs.msg import Transition
 
 #: Launch arguments that override a parameter, and the nodes that take it.
 OVERRIDES = {
@@ -118,12 +132,16 @@ def _graph(context: LaunchContext) -> list:
         for node in OVERRIDES[name]:
             per_node[node][name] = value
     common = {"output": "screen"}
-    learner = Node(
+    # The launch is the lifecycle manager of the learner and the sims (autostart off).
+    managed = {"autostart": False}
+    learner = LifecycleNode(
         package="acpo_learner",
         executable="learner_node",
         name="acpo_learner",
         namespace=namespace,
-        parameters=_parameters(params_file, {**per_node["learner"], "num_sims": num_sims}),
+        parameters=_parameters(
+            params_file, {**per_node["learner"], "num_sims": num_sims, **managed}
+        ),
         on_exit=[Shutdown(reason="training finished")],
         **common,
     )
@@ -157,18 +175,19 @@ def _graph(context: LaunchContext) -> list:
             )
             for i in range(num_sims)
         ]
-    actions = [learner, *_recorder(context, namespace, params_file, given)]
+    actions = [*_brought_up(learner), *_recorder(context, namespace, params_file, given)]
     for ns, sim_id, sim_values, executor_values, remappings in pairs:
+        sim = LifecycleNode(
+            package="safe_sim_bridge",
+            executable="sim_node",
+            name="sim_node",
+            namespace=ns,
+            parameters=_parameters(params_file, {**sim_values, "sim_id": sim_id, **managed}),
+            remappings=remappings,
+            **common,
+        )
         actions += [
-            Node(
-                package="safe_sim_bridge",
-                executable="sim_node",
-                name="sim_node",
-                namespace=ns,
-                parameters=_parameters(params_file, {**sim_values, "sim_id": sim_id}),
-                remappings=remappings,
-                **common,
-            ),
+            *_brought_up(sim),
             Node(
                 package="acpo_learner",
                 executable="policy_executor",
@@ -180,6 +199,36 @@ def _graph(context: LaunchContext) -> list:
             ),
         ]
     return actions
+
+
+def _brought_up(node: LifecycleNode) -> list:
+    """``node`` and what brings it up: configure once it runs, activate once configured; a
+    failed configure ends the launch (as the node's own autostart would have)."""
+
+    def change(transition: int) -> EmitEvent:
+        return EmitEvent(
+            event=ChangeState(
+                lifecycle_node_matcher=matches_action(node), transition_id=transition
+            )
+        )
+
+    def on(goal: str, entities: list) -> RegisterEventHandler:
+        return RegisterEventHandler(
+            OnStateTransition(
+                target_lifecycle_node=node,
+                start_state="configuring",
+                goal_state=goal,
+                entities=entities,
+            )
+        )
+
+    failed = "a node failed to configure (the reason is in its log)"
+    return [
+        on("inactive", [change(Transition.TRANSITION_ACTIVATE)]),
+        on("unconfigured", [LogInfo(msg=failed), Shutdown(reason=failed)]),
+        node,
+        change(Transition.TRANSITION_CONFIGURE),
+    ]
 
 
 def _recorder(context: LaunchContext, namespace: str, params_file: str, given: dict) -> list:
