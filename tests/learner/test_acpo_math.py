@@ -13,6 +13,7 @@ from acpo_learner.algos.acpo import (
     ADMMState,
     acpo_actor_loss,
     admm_step,
+    preset_config,
     proximal_term,
     sigma_at,
     xi_branch,
@@ -130,12 +131,14 @@ def test_exact_admm_keeps_lambda_in_zero_sigma():
 
 
 def test_sigma_schedule():
-    config = ACPOConfig(sigma_schedule="linear_warmup")
+    config = ACPOConfig(sigma_schedule="linear_warmup", sigma_max=5.0)  # the paper's warm-up
     assert sigma_at(config, 0) == pytest.approx(1.0)
     assert sigma_at(config, 1) == pytest.approx(1.08)
     assert sigma_at(config, 50) == pytest.approx(5.0)
     assert sigma_at(config, 500) == pytest.approx(5.0)
-    assert sigma_at(ACPOConfig(), 0) == pytest.approx(5.0)  # the default: constant
+    assert sigma_at(ACPOConfig(), 0) == pytest.approx(20.0)  # the default: constant
+    assert sigma_at(preset_config("paper"), 50) == pytest.approx(5.0)
+    assert sigma_at(preset_config("acpo-code"), 0) == pytest.approx(5.0)
 
 
 def test_lambda_projection():

@@ -74,7 +74,7 @@
     lambda_lr: 0.01
     lambda_init: 0.001
     sigma_init: 1.0
-    sigma_max: 5.0
+    sigma_max: 20.0
     sigma_warmup_epochs: 50
     sigma_schedule: constant
     xi_init: xi_star

@@ -49,8 +49,9 @@ class ACPOConfig(OnPolicyConfig):
     The defaults are this project's, chosen to keep the constraint at any budget (§2.5):
     Theorem 3's PI gains at CPPOPID's K_p = ρ = 0.1, K_i = ϱ = 0.01; the slack minimised with
     the policy (w = clip(λ + ρ L_c, 0, σ), never negative); the exact slack step (ϑ = 1,
-    ξ₀ = ξ*); σ ≡ 5 (no warm-up, nothing tied to the run's length); a 20 % margin below the
-    limit (the PI loop lags a rising cost by a few units). ``preset_config('acpo-code')`` and
+    ξ₀ = ξ*); σ ≡ 20 (no warm-up, nothing tied to the run's length; above the multiplier
+    the constraint needs, as the exact penalty must be, paper Lemma 2); a 20 % margin below
+    the limit (the PI loop lags a rising cost by a few units). ``preset_config('acpo-code')`` and
     ``preset_config('paper')`` give the published variants.
     """
 
@@ -61,7 +62,9 @@ class ACPOConfig(OnPolicyConfig):
     lambda_lr: float = option(0.01, "multiplier step varrho (integral gain)", low=0.0)
     lambda_init: float = option(0.001, "initial multiplier lambda_0")
     sigma_init: float = option(1.0, "initial exact-penalty weight sigma_0", low=0.0)
-    sigma_max: float = option(5.0, "final exact-penalty weight sigma_max", low=0.0)
+    sigma_max: float = option(
+        20.0, "exact-penalty weight sigma_max (the cap of the cost weight w)", low=0.0
+    )
     sigma_warmup_epochs: int = option(50, "epochs of the linear sigma warm-up", low=1)
     sigma_schedule: str = option(
         "constant",
