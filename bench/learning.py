@@ -600,9 +600,7 @@ def export_record(plan: Plan, args) -> Path | None:
     policy as safetensors (actor weights, normalizer statistics and the metadata an executor
     needs) and the evaluation JSON. Idempotent; returns the record dir, or None if the run is
     not finished or has no checkpoint to take the policy from."""
-    from safetensors.numpy import save_file
-
-    from acpo_learner.cli.export import policy_parts
+    from acpo_learner.cli.export import policy_parts, write_policy_file
     from acpo_learner.runner import load_algorithm
 
     if args.results is None or run_state(plan.run_dir, plan.target_epoch) != "done":
@@ -619,11 +617,10 @@ def export_record(plan: Plan, args) -> Path | None:
     shutil.copyfile(plan.run_dir / "run.json", dst / "run.json")
     for ev in plan.run_dir.glob(f"eval_epoch{epoch:06d}_*.json"):
         shutil.copyfile(ev, dst / ev.name)
-    if not (dst / POLICY_FILE).exists():
-        algo, meta = load_algorithm(plan.run_dir)
-        tensors, metadata = policy_parts(algo, meta)  # as acpo-export writes it
-        save_file(tensors, str(dst / f"{POLICY_FILE}.tmp"), metadata=metadata)
-        (dst / f"{POLICY_FILE}.tmp").replace(dst / POLICY_FILE)
+    # Always from this run: a record dir may hold an older run's policy (the same policy
+    # gives the same bytes, as acpo-export writes it).
+    algo, meta = load_algorithm(plan.run_dir)
+    write_policy_file(dst / POLICY_FILE, *policy_parts(algo, meta))
     return dst
 
 

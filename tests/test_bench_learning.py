@@ -354,6 +354,12 @@ def test_results_records_redraw_the_table(bench, tmp_path, capsys):
         load_file(str(record / "policy.safetensors")), metadata
     )
     assert seed == 0 and policy.obs_dim == int(metadata["obs_dim"])
+    # A record dir that holds another run's policy (a cell retrained with new defaults) gets
+    # this run's, when the finished run is exported again.
+    exported = (record / "policy.safetensors").read_bytes()
+    (record / "policy.safetensors").write_bytes(b"an older run's policy")
+    assert bench.main([*common, "--jobs", "1", "--out", str(out), "--results", str(results)]) == 0
+    assert (record / "policy.safetensors").read_bytes() == exported
     table_runs = table_rows((out / "SafetyToyBudget-v0" / "results.md").read_text())
     capsys.readouterr()
     assert bench.main([*common, "--out", str(results), "--report-only"]) == 0
