@@ -100,7 +100,10 @@ class Rogue:
         self.rng = np.random.default_rng(0)
         self.sent = 0
         self.kinds = itertools.cycle(range(6))
-        node.create_timer(0.005, self.publish)
+        # 50 Hz on each topic: garbage of every kind all through the run, at a rate that a
+        # loaded single core still drains (at 200 Hz the depth-10 reader queues of a starved
+        # executor stayed full of garbage, and evicted every real message before its take).
+        node.create_timer(0.02, self.publish)
 
     def _array(self, kind: int) -> Float32MultiArray:
         msg = Float32MultiArray()
