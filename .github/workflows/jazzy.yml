@@ -77,8 +77,9 @@ jobs:
           set -m
           # Small epochs so that metrics and a checkpoint appear within seconds; total_steps is
           # large so the graph is still training while the CLI inspects it.
+          # record:= also checks that `ros2 bag info` reads what acpo-record writes.
           ros2 launch acpo_learner train.launch.py num_envs:=2 steps_per_epoch:=200 \
-            total_steps:=1000000 run_dir:="$RUN_DIR" > "$LOG" 2>&1 &
+            total_steps:=1000000 run_dir:="$RUN_DIR" record:="$RUN_DIR/bag" > "$LOG" 2>&1 &
           LAUNCH_PID=$!
           trap 'kill -INT "$LAUNCH_PID" 2>/dev/null || true; echo "--- launch log"; cat "$LOG"' EXIT
 
@@ -111,6 +112,8 @@ jobs:
           ls -R "$RUN_DIR/checkpoints"
           test -f "$RUN_DIR/checkpoints/latest.json"
           test -f "$RUN_DIR/metrics.jsonl"
+          ros2 bag info "$RUN_DIR/bag" | tee baginfo.txt
+          grep -q "/acpo/learner/policy" baginfo.txt
 
       - name: Logs
         if: always()
