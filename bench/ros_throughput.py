@@ -8,6 +8,10 @@ Three ways to train the same task, N and algorithm config, each for ``--epochs``
 * ``3-process``: the ``sim_node``, ``policy_executor`` and ``learner_node`` console scripts as
   three processes (in one private network namespace when run as root).
 
+``--executors lean rclpy`` runs the two graph modes once per executor (``ACPO_EXECUTOR``:
+:class:`acpo_msgs_py.executor.LeanExecutor`, the default, and rclpy's
+``SingleThreadedExecutor``), alternating, so their ratio comes from one run.
+
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
 steps/s, and the ratio to the offline runner. Usage::
@@ -103,6 +107,10 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--steps-per-epoch", type=int, default=20_000)
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    parser.add_argument(
+        "--executors", nargs="+", default=["lean"], choices=["lean", "rclpy"],
+        help="ACPO_EXECUTOR values to run the graph modes with",
+    )  # fmt: skip
     args = parser.parse_args()
     cls = get_algorithm(args.algorithm)
     cfg = cls.config_class(
@@ -113,7 +121,12 @@ def main() -> None:
         f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
     )
     results = {}
-    for mode in args.modes:
+    runs = [(mode, None) for mode in args.modes if mode == "offline"]
+    runs += [(m, e) for e in args.executors for m in args.modes if m != "offline"]
+    for mode, executor in runs:
+        if executor is not None:
+            os.environ["ACPO_EXECUTOR"] = executor
+        label = mode if executor is None or len(args.executors) == 1 else f"{mode} ({executor})"
         run_dir = tempfile.mkdtemp(prefix=f"ros-bench-{mode}-")
         run = RunConfig(
             task=args.task,
@@ -125,8 +138,8 @@ def main() -> None:
         )
         start = time.perf_counter()
         records = MODES[mode](run, cfg)
-        results[mode] = summarize(records)
-        results[mode]["wall_s"] = time.perf_counter() - start
+        results[label] = summarize(records)
+        results[label]["wall_s"] = time.perf_counter() - start
         shutil.rmtree(run_dir, ignore_errors=True)
     base = results.get("offline")
     print("| mode | training steps/s | rollout steps/s | epoch s | ratio to offline | wall s |")

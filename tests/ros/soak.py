@@ -5,6 +5,14 @@ Not part of the test run (no ``test_`` prefix); run it by hand::
     .venv/bin/python tests/ros/soak.py --minutes 10 --workdir /tmp/soak
     .venv/bin/python tests/ros/soak.py --sims 4 --epochs 300 --workdir /tmp/soak4
 
+A several-sim reference can train beside the soak, on the other core: ``--reference-only``
+trains it into its ``--workdir`` and stops; ``--reference-from THAT_WORKDIR`` soaks at once
+and, at the end, waits for that reference and compares with it::
+
+    taskset -c 1 python tests/ros/soak.py --sims 4 --epochs 900 --reference-only --workdir /tmp/r
+    taskset -c 0 python tests/ros/soak.py --sims 4 --epochs 900 --minutes 60 \
+        --reference-from /tmp/r --workdir /tmp/s
+
 Every ``--period`` seconds (jittered) one process is killed (-9) and restarted (the learner
 with ``resume``) or paused for 1-5 s. With one sim the run must equal the offline runner's
 (metrics and final tensors); with ``--sims K`` (K sim + executor pairs in ``/sim_i`` feeding
@@ -16,6 +24,7 @@ printed after its warm-up (a tenth of its samples) and at its last sample.
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import sys
 import time
@@ -39,6 +48,41 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+def train_reference(args, epochs, steps, algo, graph_for) -> tuple[list[dict], Path]:
+    """The run the soak must equal: the offline runner's (one sim) or the same graph's
+    without faults (several sims)."""
+    sims = args.sims
+    reference_dir = args.workdir / ("offline" if sims == 1 else "reference")
+    print(f"reference ({'offline runner' if sims == 1 else 'fault-free graph'}): "
+          f"{epochs} epochs, {sims} sim(s)", flush=True)  # fmt: skip
+    if sims == 1:
+        run = RunConfig(task=TASK, num_envs=2, seed=11, run_dir=str(reference_dir),
+                        progress=False, tensorboard=False)  # fmt: skip
+        return train(run, ACPOConfig(steps_per_epoch=steps, **algo)), reference_dir
+    reference_dir.mkdir(parents=True, exist_ok=True)
+    with graph_for(reference_dir) as graph:
+        graph.start_all()
+        assert graph.finish(timeout=epochs * 60 + 600) == 0, graph.tails()
+        # The ros/* counters (re-sends, restarts) are the faults' own: not compared.
+        reference = [without_ros_counters(r) for r in graph.metrics()]
+    print(f"reference done: {len(reference)} epochs", flush=True)
+    return reference, graph.run_dir
+
+
+def wait_for_reference(workdir: Path, epochs: int) -> tuple[list[dict], Path]:
+    """The records of a ``--reference-only`` run of ``epochs`` epochs (waits for it)."""
+    done = workdir / "reference.done"
+    print(f"waiting for the reference in {workdir}", flush=True)
+    deadline = time.monotonic() + epochs * 60 + 600
+    while not done.exists():
+        assert time.monotonic() < deadline, f"no {done} after {epochs * 60 + 600} s"
+        time.sleep(5.0)
+    assert int(done.read_text()) == epochs, f"{done}: another epoch count"
+    run_dir = workdir / "reference" / "run"
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [without_ros_counters(json.loads(line)) for line in lines if line.strip()], run_dir
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
@@ -47,6 +91,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0, help="of the fault schedule")
     parser.add_argument("--sims", type=int, default=1, help="sim + executor pairs")
     parser.add_argument("--epochs", type=int, default=0, help="default: from --minutes")
+    parser.add_argument("--reference-only", action="store_true", help="train the reference, stop")
+    parser.add_argument("--reference-from", type=Path, help="a --reference-only workdir")
     args = parser.parse_args()
     rng = random.Random(args.seed)
     sims = args.sims
@@ -56,6 +102,8 @@ def main() -> int:
     shared = {"task": TASK, "num_envs": 2 * sims, "seed": 11, "steps_per_epoch": steps}
     algo = {"total_steps": epochs * steps, "update_iters": 2, "batch_size": 500}
     domain = rng.randint(101, 200)
+    if args.reference_only:
+        domain = 201 + args.seed % 30  # never the soak's own (101-200)
 
     def graph_for(workdir: Path) -> Graph:
         learner = {**shared, **algo, "run_dir": workdir / "run", "tensorboard": "false"}
@@ -79,21 +127,13 @@ def main() -> int:
         return Graph(workdir, domain, params, ros_args)
 
     reference_dir = args.workdir / ("offline" if sims == 1 else "reference")
-    print(f"reference ({'offline runner' if sims == 1 else 'fault-free graph'}): "
-          f"{epochs} epochs, {sims} sim(s)", flush=True)  # fmt: skip
-    if sims == 1:
-        run = RunConfig(task=TASK, num_envs=2, seed=11, run_dir=str(reference_dir),
-                        progress=False, tensorboard=False)  # fmt: skip
-        reference = train(run, ACPOConfig(steps_per_epoch=steps, **algo))
+    if args.reference_from is not None:
+        reference = None  # compared at the end, once that reference has finished
     else:
-        reference_dir.mkdir(parents=True, exist_ok=True)
-        with graph_for(reference_dir) as graph:
-            graph.start_all()
-            assert graph.finish(timeout=epochs * 60 + 600) == 0, graph.tails()
-            # The ros/* counters (re-sends, restarts) are the faults' own: not compared.
-            reference = [without_ros_counters(r) for r in graph.metrics()]
-            reference_dir = graph.run_dir
-        print(f"reference done: {len(reference)} epochs", flush=True)
+        reference, reference_dir = train_reference(args, epochs, steps, algo, graph_for)
+        if args.reference_only:
+            (args.workdir / "reference.done").write_text(f"{epochs}\n")
+            return 0
     rss: dict[str, list[int]] = {}
     with graph_for(args.workdir) as graph:
         graph.start_all()
@@ -119,6 +159,8 @@ def main() -> int:
             print("soak time over; waiting for the run to finish", flush=True)
         code = graph.finish(timeout=args.minutes * 60 + 600)
         assert code == 0, graph.tails()
+        if reference is None:
+            reference, reference_dir = wait_for_reference(args.reference_from, epochs)
         assert_same_run(reference, graph.metrics(), reference_dir, graph.run_dir)
     print(f"identical to the {'offline' if sims == 1 else 'fault-free'} run: {epochs} epochs")
     for name, samples in rss.items():

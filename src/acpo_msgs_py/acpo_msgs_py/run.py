@@ -20,9 +20,11 @@ from typing import Any
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
+
+from acpo_msgs_py.executor import make_executor
 
 
 class StopOnSignal:
@@ -116,7 +118,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int
         print(f"{os.path.basename(sys.argv[0])}: error: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     try:
         if getattr(getattr(node, "options", None), "autostart", False) and not bring_up(node):
             return 1

@@ -16,13 +16,15 @@ Watching: ``--image-period S`` has the sim publish a rendered frame of env 0 on 
 (``sensor_msgs/Image``) every S seconds, for rqt_image_view, RViz or Foxglove (and the bag).
 Rendering changes nothing in the run either (tests/ros/test_image.py).
 
-Executor: a ``SingleThreadedExecutor``. The learner trains on its own update thread, so
-message, parameter and lifecycle callbacks are served during an update (what a
-``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
+Executor: :class:`acpo_msgs_py.executor.LeanExecutor`, rclpy's ``SingleThreadedExecutor``
+with a cached wait set (a third of its time per lock-step message). The learner trains on its
+own update thread, so message, parameter and lifecycle callbacks are served during an update
+(what a ``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
 ``MultiThreadedExecutor`` was measured and rejected here (2 cores): it cost about twice as
 much per lock-step exchange, and in 4 of 4 small HalfCheetah runs it stopped making progress
 (it re-submits ready entities of busy callback groups faster than its two workers drain them).
-``run_stack(executor_class=...)`` still takes another executor class for experiments.
+``run_stack(executor_class=...)`` still takes another executor class for experiments, and
+``ACPO_EXECUTOR=rclpy`` selects rclpy's own.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from typing import Any
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
@@ -45,6 +47,7 @@ from acpo_learner.nodes.learner_node import NOT_LEARNER, LearnerNode
 from acpo_learner.nodes.policy_executor import PolicyExecutor
 from acpo_learner.runner import RunConfig
 from acpo_msgs_py import DEFAULT_NAMESPACE
+from acpo_msgs_py.executor import make_executor
 from acpo_msgs_py.run import StopOnSignal, bring_up, spin_until
 from safe_sim_bridge.sim_node import SimNode
 
@@ -88,7 +91,7 @@ def run_stack(
     namespace: str = DEFAULT_NAMESPACE,
     context: Context | None = None,
     timeout_sec: float | None = None,
-    executor_class: type = SingleThreadedExecutor,
+    executor_class: type | None = None,
     stop: StopOnSignal | None = None,
     record: str | os.PathLike | None = None,
     recorded: dict[str, int] | None = None,
@@ -116,7 +119,9 @@ def run_stack(
     lean = {**kwargs, "start_parameter_services": False}
     nodes = [learner]
     recorder = None
-    executor = executor_class(context=context)
+    executor = (
+        make_executor(context) if executor_class is None else executor_class(context=context)
+    )
     try:
         if record is not None and learner.session is not None:
             # Before the sim and the executor: their first messages are recorded too (the

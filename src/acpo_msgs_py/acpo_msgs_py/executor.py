@@ -1,0 +1,337 @@
+"""A single-threaded executor for the lock-step exchange: one cached wait set, no per-message
+task.
+
+The lock-step exchange costs two messages and two executor turns per vector step. With rclpy's
+``SingleThreadedExecutor`` a turn is mostly Python bookkeeping, not DDS (the data is ready
+when the wait starts; ``bench/ros_throughput.py``): every ``spin_once`` rebuilds the wait set
+from scratch (an ``ExitStack`` entering every handle, a ``NumberOfEntities`` sum per QoS event
+handler, a new rcl wait set), creates an rcl timer for its timeout, and runs each callback as
+a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothing.
+
+:class:`LeanExecutor` is that executor with three changes, nothing else:
+
+* the wait set and the entered handles are **kept** while the nodes' entities stay the same
+  (a tuple of their ids, checked every turn), and rebuilt when any is added or removed;
+* the timeout is the wait's own, not a timer;
+* a **subscription with a plain function** as its callback is taken and called directly, in
+  its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler.
+  Everything else (timers, services, clients, guard conditions, waitables, coroutine
+  callbacks, tasks from ``create_task``) goes through rclpy's own handler path unchanged.
+
+All ready entities of one wait are served, in rclpy's order (per node: timers, subscriptions,
+guard conditions, clients, services; waitables first), before the next wait. Written against
+rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the executor's internal
+hooks (``_wait_for_ready_callbacks``' building blocks), so a new rclpy must pass
+``tests/ros/test_executor.py`` before it is pinned. ``ACPO_EXECUTOR=rclpy`` in the environment
+makes every node and ``acpo-stack`` use rclpy's own executor instead (:func:`make_executor`).
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+from collections import deque
+from collections.abc import Callable
+from contextlib import ExitStack
+from typing import Any
+
+from rclpy.exceptions import InvalidHandle
+from rclpy.executors import (
+    ConditionReachedException,
+    ExternalShutdownException,
+    ShutdownException,
+    SingleThreadedExecutor,
+    TimeoutException,
+)
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.subscription import Subscription
+from rclpy.utilities import timeout_sec_to_nsec
+from rclpy.waitable import NumberOfEntities
+
+
+class _Plan:
+    """One wait set over a fixed set of entities, their handles held (entered) meanwhile."""
+
+    def __init__(self, executor: LeanExecutor, nodes: list[Any], key: tuple) -> None:
+        self.key = key
+        self.stack = ExitStack()
+        self.subs: list[tuple[Any, Any]] = []  # (subscription, node)
+        self.timers: list[tuple[Any, Any]] = []
+        self.clients: list[tuple[Any, Any]] = []
+        self.services: list[tuple[Any, Any]] = []
+        self.guards: list[Any] = []
+        self.node_guards: list[tuple[Any, Any]] = []
+        self.waitables: list[tuple[Any, Any]] = []
+        # Subscriptions served directly: a plain-function callback (not a coroutine).
+        self.direct: set[int] = set()
+        count = NumberOfEntities()
+        try:
+            for node in nodes:
+                for kind, into in (
+                    ("subscriptions", self.subs),
+                    ("timers", self.timers),
+                    ("clients", self.clients),
+                    ("services", self.services),
+                ):
+                    for entity in getattr(node, kind):
+                        if not executor.can_execute(entity):
+                            continue
+                        try:
+                            self.stack.enter_context(entity.handle)
+                        except InvalidHandle:
+                            continue
+                        into.append((entity, node))
+                for gc in node.guards:
+                    if executor.can_execute(gc):
+                        try:
+                            self.stack.enter_context(gc.handle)
+                        except InvalidHandle:
+                            continue
+                        self.node_guards.append((gc, node))
+                for waitable in node.waitables:
+                    if executor.can_execute(waitable):
+                        try:
+                            self.stack.enter_context(waitable)
+                        except InvalidHandle:
+                            continue
+                        self.waitables.append((waitable, node))
+                        count += waitable.get_num_entities()
+            for gc in (executor._guard, executor._sigint_gc):
+                self.stack.enter_context(gc.handle)
+                self.guards.append(gc)
+            self.stack.enter_context(executor._context.handle)
+            self.wait_set = _rclpy.WaitSet(
+                count.num_subscriptions + len(self.subs),
+                count.num_guard_conditions + len(self.guards) + len(self.node_guards),
+                count.num_timers + len(self.timers),
+                count.num_clients + len(self.clients),
+                count.num_services + len(self.services),
+                count.num_events,
+                executor._context.handle,
+            )
+        except BaseException:
+            self.stack.close()
+            raise
+        for sub, _ in self.subs:
+            if sub._callback_type is Subscription.CallbackType.MessageOnly and not (
+                inspect.iscoroutinefunction(sub.callback)
+            ):
+                self.direct.add(id(sub))
+
+    def wait(self, timeout_nsec: int) -> None:
+        ws = self.wait_set
+        ws.clear_entities()
+        for sub, _ in self.subs:
+            ws.add_subscription(sub.handle)
+        for cli, _ in self.clients:
+            ws.add_client(cli.handle)
+        for srv, _ in self.services:
+            ws.add_service(srv.handle)
+        for tmr, _ in self.timers:
+            ws.add_timer(tmr.handle)
+        for gc, _ in self.node_guards:
+            if gc._executor_triggered:  # retrigger a guard that was triggered, not handled
+                gc.trigger()
+            ws.add_guard_condition(gc.handle)
+        for gc in self.guards:
+            ws.add_guard_condition(gc.handle)
+        for waitable, _ in self.waitables:
+            waitable.add_to_wait_set(ws)
+        ws.wait(timeout_nsec)
+
+    def close(self) -> None:
+        self.stack.close()
+
+
+class LeanExecutor(SingleThreadedExecutor):
+    """``SingleThreadedExecutor`` with a cached wait set and direct subscription callbacks
+    (module docstring). Same API; ``spin_once(timeout)`` may return before the timeout
+    when woken (by ``wake()``, a guard condition) with nothing to run, as callers that loop
+    on a condition expect."""
+
+    def __init__(self, *, context: Any = None) -> None:
+        super().__init__(context=context)
+        self._plan: _Plan | None = None
+        self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
+        self._served_tasks = False
+
+    # ----------------------------------------------------------------- the wait
+    def _key(self, nodes: list[Any]) -> tuple:
+        """What the wait set holds: every node's entities, by identity. While a task is in
+        progress (a coroutine callback, a handler not yet run) some entities may not run: then
+        which may, as rclpy's ``can_execute`` says, is part of the key too."""
+        key: list[Any] = []
+        kinds = ("subscriptions", "timers", "clients", "services", "guards", "waitables")
+        if self._tasks:
+            ok = self.can_execute
+            for node in nodes:
+                key.append(id(node))
+                for kind in kinds:
+                    key.extend(id(e) if ok(e) else None for e in getattr(node, kind))
+                    key.append(kind)
+        else:  # nothing runs now (single thread, no task): every entity may run
+            for node in nodes:
+                key.append(id(node))
+                for kind in kinds:
+                    key.extend(map(id, getattr(node, kind)))
+                    key.append(kind)
+        return tuple(key)
+
+    def _wait_once(self, timeout_sec: Any, condition: Callable[[], bool]) -> None:
+        """One wait; queue what became ready; raise like rclpy when nothing did."""
+        if self._is_shutdown:
+            raise ShutdownException()
+        if condition():
+            raise ConditionReachedException()
+        nodes = list(self.get_nodes())
+        if not self._served_tasks:
+            # Tasks in progress (coroutines, create_task) run before the wait, as in rclpy;
+            # the next turn waits even if they are still pending (no busy loop).
+            self._served_tasks = True
+            with self._tasks_lock:
+                self._tasks = [t for t in self._tasks if not t[0].done()]
+                pending = [t for t in reversed(self._tasks) if not t[0].executing()]
+            self._ready.extend(t for t in pending if t[2] is None or t[2] in nodes)
+            if self._ready:
+                return
+        self._served_tasks = False
+        key = self._key(nodes)
+        if self._plan is None or self._plan.key != key:
+            self._drop_plan()
+            self._plan = _Plan(self, nodes, key)
+        plan = self._plan
+        timeout = getattr(timeout_sec, "timeout", timeout_sec)
+        plan.wait(timeout_sec_to_nsec(timeout))
+        if self._is_shutdown:
+            raise ShutdownException()
+        if not self._context.ok():
+            raise ExternalShutdownException()
+        ws = plan.wait_set
+        subs_ready = set(ws.get_ready_entities("subscription"))
+        guards_ready = set(ws.get_ready_entities("guard_condition"))
+        timers_ready = set(ws.get_ready_entities("timer"))
+        clients_ready = set(ws.get_ready_entities("client"))
+        services_ready = set(ws.get_ready_entities("service"))
+        for gc, _ in plan.node_guards:
+            if gc.handle.pointer in guards_ready:
+                gc._executor_triggered = True
+        ready = self._ready
+        for waitable, node in plan.waitables:
+            if waitable.is_ready(ws) and waitable.callback_group.can_execute(waitable):
+                ready.append(
+                    (self._make_handler(waitable, node, self._take_waitable), waitable, node)
+                )
+        by_node: dict[int, list] = {}
+        for tmr, node in plan.timers:
+            if tmr.handle.pointer in timers_ready and tmr.handle.is_timer_ready():
+                by_node.setdefault(id(node), []).append(("timer", tmr, node))
+        for sub, node in plan.subs:
+            if sub.handle.pointer in subs_ready:
+                by_node.setdefault(id(node), []).append(("sub", sub, node))
+        for gc, node in plan.node_guards:
+            if gc._executor_triggered:
+                by_node.setdefault(id(node), []).append(("guard", gc, node))
+        for cli, node in plan.clients:
+            if cli.handle.pointer in clients_ready:
+                by_node.setdefault(id(node), []).append(("client", cli, node))
+        for srv, node in plan.services:
+            if srv.handle.pointer in services_ready:
+                by_node.setdefault(id(node), []).append(("service", srv, node))
+        take = {
+            "timer": self._take_timer,
+            "guard": self._take_guard_condition,
+            "client": self._take_client,
+            "service": self._take_service,
+        }
+        for node in nodes:
+            for kind, entity, owner in by_node.get(id(node), ()):
+                if not entity.callback_group.can_execute(entity):
+                    continue
+                if kind == "sub" and id(entity) in plan.direct:
+                    ready.append((_DirectTake(entity), entity, owner))
+                else:
+                    fn = self._take_subscription if kind == "sub" else take[kind]
+                    ready.append((self._make_handler(entity, owner, fn), entity, owner))
+        if not ready:
+            raise TimeoutException()
+
+    def _drop_plan(self) -> None:
+        if self._plan is not None:
+            self._plan.close()
+            self._plan = None
+
+    # ------------------------------------------------------- rclpy's entry points
+    def wait_for_ready_callbacks(
+        self, timeout_sec: Any = None, nodes: Any = None, condition: Callable[[], bool] = bool
+    ) -> tuple[Callable[[], Any], Any, Any]:
+        if nodes is not None:  # rclpy's path serves a subset of nodes; not used by the stack
+            return super().wait_for_ready_callbacks(timeout_sec, nodes, condition)
+        if not self._ready:
+            self._wait_once(timeout_sec, condition if callable(condition) else bool)
+        return self._ready.popleft()
+
+    def _spin_once_impl(self, timeout_sec: Any = None, wait_condition: Any = lambda: False):
+        try:
+            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+        except (ShutdownException, TimeoutException, ConditionReachedException):
+            return
+        handler()
+        if handler.exception() is not None:
+            raise handler.exception()
+        handler.result()
+
+    def remove_node(self, node: Any) -> None:
+        super().remove_node(node)
+        self._ready = deque(r for r in self._ready if r[2] is not node)
+        self._drop_plan()
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        done = super().shutdown(timeout_sec)
+        self._ready.clear()
+        self._drop_plan()
+        return done
+
+
+class _DirectTake:
+    """Take one message from a subscription and call its (plain) callback, now, in its
+    callback group, with the Task-like ``exception()``/``result()`` the spin loop reads."""
+
+    __slots__ = ("_error", "sub")
+
+    def __init__(self, sub: Any) -> None:
+        self.sub = sub
+        self._error: BaseException | None = None
+
+    def __call__(self) -> None:
+        sub = self.sub
+        group = sub.callback_group
+        if not group.beginning_execution(sub):
+            return  # its group is busy: the next wait reports it again
+        try:
+            with sub.handle:
+                msg_info = sub.handle.take_message(sub.msg_type, sub.raw)
+            if msg_info is not None:
+                sub.callback(msg_info[0])
+        except InvalidHandle:
+            pass  # destroyed since the wait: nothing to take
+        except BaseException as error:
+            self._error = error
+        finally:
+            group.ending_execution(sub)
+
+    def exception(self) -> BaseException | None:
+        return self._error
+
+    def result(self) -> None:
+        return None
+
+
+def make_executor(context: Any = None) -> SingleThreadedExecutor:
+    """The executor the stack's processes spin: :class:`LeanExecutor`, or rclpy's
+    ``SingleThreadedExecutor`` where ``ACPO_EXECUTOR=rclpy`` (a fallback, and the baseline
+    of ``bench/ros_throughput.py --executor rclpy``)."""
+    choice = os.environ.get("ACPO_EXECUTOR", "lean").strip().lower()
+    if choice not in ("lean", "rclpy"):
+        raise ValueError(f"ACPO_EXECUTOR={choice!r}: expected 'lean' or 'rclpy'")
+    cls = SingleThreadedExecutor if choice == "rclpy" else LeanExecutor
+    return cls(context=context)
