@@ -94,6 +94,7 @@ def main() -> int:
     parser.add_argument("--reference-only", action="store_true", help="train the reference, stop")
     parser.add_argument("--reference-from", type=Path, help="a --reference-only workdir")
     args = parser.parse_args()
+    args.workdir.mkdir(parents=True, exist_ok=True)
     rng = random.Random(args.seed)
     sims = args.sims
     # About 1.5 s of rollout and update per epoch here (one sim): enough for the whole soak.
