@@ -34,6 +34,7 @@ import array
 import hashlib
 import json
 import math
+import re
 import zlib
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -71,9 +72,14 @@ class Header(NamedTuple):
     crc: int = 0
 
     def label(self) -> str:
-        ids = "".join(f" {key}={int(getattr(self, key))}" for key in ID_KEYS if getattr(self, key))
-        ints = " ".join(f"{key}={int(getattr(self, key))}" for key in INT_KEYS)
-        return f"{SCHEMA} kind={self.kind} {ints}{ids}"
+        text = (
+            f"{SCHEMA} kind={self.kind} seq={int(self.seq)} policy={int(self.policy)} "
+            f"sim={int(self.sim)} step={int(self.step)}"
+        )
+        for key, value in zip(ID_KEYS, self[5:], strict=True):
+            if value:
+                text += f" {key}={int(value)}"
+        return text
 
 
 def sha_key(sha256_hex: str) -> int:
@@ -144,8 +150,25 @@ def _parse_int(pairs: dict[str, str], key: str, field: str) -> int:
         raise MessageError(str(err)) from None
 
 
+_NUMBER = "([0-9]{1,19})"
+#: The label as :meth:`Header.label` writes it (every message of the stack's own nodes): parsed
+#: in one match. Anything else (other key orders, errors) takes the general path, which says
+#: what is wrong.
+_CANONICAL = re.compile(
+    f"{re.escape(SCHEMA)} kind=([^ ]*) "
+    + " ".join(f"{key}={_NUMBER}" for key in INT_KEYS)
+    + "".join(f"(?: {key}={_NUMBER})?" for key in ID_KEYS)
+)
+
+
 def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> Header:
     """Parse and check an array message's label header of ``kind``."""
+    if isinstance(label, str) and len(label) <= MAX_LABEL:
+        match = _CANONICAL.fullmatch(label)
+        if match is not None and match.group(1) == kind:
+            values = [int(g) if g is not None else 0 for g in match.groups()[1:]]
+            if max(values) < _INT_LIMIT:
+                return Header(kind, *values)
     pairs = _parse_pairs(label, field)
     required = {"kind", *INT_KEYS}
     missing, unknown = required - set(pairs), set(pairs) - required - set(ID_KEYS)
@@ -180,13 +203,14 @@ def _encode_array(header: Header, axes: Sequence[str], values: np.ndarray) -> Fl
     if data.ndim != len(axes):
         raise ValueError(f"{header.kind}: expected {len(axes)} axes, got shape {data.shape}")
     sizes = data.shape
-    strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
-    msg = Float32MultiArray()
     dims = [MultiArrayDimension(label=header.label(), size=1, stride=data.size)]
-    dims += [
-        MultiArrayDimension(label=label, size=size, stride=stride)
-        for label, size, stride in zip(axes, sizes, strides, strict=True)
-    ]
+    strides, stride = [], 1
+    for size in reversed(sizes):  # C order: the product of this and every later size
+        stride *= int(size)
+        strides.append(stride)
+    for label, size, stride in zip(axes, sizes, reversed(strides), strict=True):
+        dims.append(MultiArrayDimension(label=label, size=int(size), stride=stride))
+    msg = Float32MultiArray()
     msg.layout.dim = dims
     msg.layout.data_offset = 0
     msg.data = array.array("f", data.tobytes())
@@ -233,7 +257,8 @@ def _decode_array(
 
 
 def _require_finite(kind: str, name: str, values: np.ndarray) -> None:
-    if not np.isfinite(values).all():
+    # One reduction: a float64 sum of float32 values is finite exactly when every value is.
+    if not math.isfinite(values.sum(dtype=np.float64)):
         raise MessageError(f"{kind}: field {name!r} has non-finite values")
 
 
