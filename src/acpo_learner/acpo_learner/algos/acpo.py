@@ -309,6 +309,38 @@ def proximal_shift(
     return torch.as_tensor(np.asarray(offset) + slack + lam / rho, dtype=torch.float32)
 
 
+class _ADMMEpoch:
+    """One epoch's ADMM steps (§2.4) around the policy loop: the batch, the cost offset and σ
+    are fixed for the epoch; ``admm`` moves ξ and λ (per epoch after the loop, or after each
+    pass), ``consts`` gives the loop the constants of its next pass."""
+
+    def __init__(
+        self, algo: ACPO, batch: Batch, offset: np.ndarray, jc_valid: bool, sigma: float
+    ) -> None:
+        self.algo, self.batch, self.offset, self.jc_valid = algo, batch, offset, jc_valid
+        self.sigma, self.sigma_t = sigma, torch.tensor(sigma, dtype=torch.float32)
+        self.info: dict[str, np.ndarray] = {}  # the last ADMM step's diagnostics
+
+    def residual(self) -> np.ndarray:
+        """L̂ at the current policy: the scaled cost surrogate plus the offset Ĵ_c − target."""
+        cfg = self.algo.config
+        return cfg.surrogate_scale * self.algo._cost_surrogate(self.batch) + self.offset
+
+    def admm(self, _: int | None = None) -> np.ndarray:
+        """One ADMM step at the current policy (skipped without Ĵ_c); returns L̂."""
+        residual = self.residual()
+        if self.jc_valid:
+            algo = self.algo
+            algo.admm, self.info = admm_step(algo.admm, residual, algo.config, self.sigma)
+        return residual
+
+    def consts(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy loss's constants for the next pass: the proximal shift (K,) and σ."""
+        cfg, admm = self.algo.config, self.algo.admm
+        exact = cfg.policy_slack == "exact"
+        return proximal_shift(self.offset, admm.xi, admm.lam, cfg.rho, exact), self.sigma_t
+
+
 class ACPO(Algorithm):
     """ACPO with K ≥ 1 constraints; each constraint has its own slack and multiplier."""
 
@@ -344,35 +376,16 @@ class ACPO(Algorithm):
         offset = (ctx.jc - target) if ctx.jc_valid else np.zeros_like(ctx.jc)
         batch, stats = core.prepare_batch()
         s_c_before = self._cost_surrogate(batch)
-        last_info: dict[str, np.ndarray] = {}
-
-        def admm(_: int | None = None) -> np.ndarray:
-            """One ADMM step at the current policy (skipped without Ĵ_c); returns L̂."""
-            nonlocal last_info
-            residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
-            if ctx.jc_valid:
-                self.admm, last_info = admm_step(self.admm, residual, cfg, sigma)
-            return residual
-
-        # The policy loop's constants, read at the start of each pass: ξ and λ change
-        # between passes only with admm_update=per_pass.
-        sigma_t = torch.tensor(sigma, dtype=torch.float32)
-        exact = cfg.policy_slack == "exact"
-
-        def consts() -> tuple[torch.Tensor, torch.Tensor]:
-            shift = proximal_shift(offset, self.admm.xi, self.admm.lam, cfg.rho, exact)
-            return shift, sigma_t
-
+        step = _ADMMEpoch(self, batch, offset, ctx.jc_valid, sigma)
+        # ξ and λ change between the policy passes only with admm_update=per_pass.
         per_pass = cfg.admm_update == "per_pass"
         stats.update(
             core.policy_loop(
-                batch, self.loss, on_pass_end=admm if per_pass else None, consts=consts
+                batch, self.loss, on_pass_end=step.admm if per_pass else None, consts=step.consts
             )
         )
-        if per_pass:
-            residual = cfg.surrogate_scale * self._cost_surrogate(batch) + offset
-        else:
-            residual = admm()
+        residual = step.residual() if per_pass else step.admm()
+        last_info = step.info
         s_c_after = self._cost_surrogate(batch)
         w = self.admm.lam + cfg.rho * (residual + self.admm.xi)
         k = core.num_costs
