@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import gymnasium
 import numpy as np
+from gymnasium.envs.registration import load_env_creator
 
 import safe_sim_bridge  # noqa: F401  (registers the tasks)
 
@@ -139,9 +140,5 @@ def _rendering_env(task: str, size: tuple[int, int], kwargs: dict) -> gymnasium.
 def _render_modes(task: str) -> list[str]:
     """The render modes an env class declares in its ``metadata``."""
     entry = gymnasium.spec(task).entry_point
-    if callable(entry):
-        cls = entry
-    else:
-        module, _, name = entry.partition(":")
-        cls = getattr(__import__(module, fromlist=[name]), name)
+    cls = entry if callable(entry) else load_env_creator(entry)
     return list(getattr(cls, "metadata", {}).get("render_modes", []))
