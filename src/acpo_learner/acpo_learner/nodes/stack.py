@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopOnSignal()
     try:
         with stop:
-            images = {"image_period": known.image_period} if known.image_period else {}
+            images = {"image_period": known.image_period}  # 0: no frames (the sim's default)
             records = run_stack(
                 run, algo_config, known.namespace, stop=stop, record=bag, sim_options=images
             )
