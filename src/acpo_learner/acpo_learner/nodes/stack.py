@@ -17,7 +17,7 @@ Watching: ``--image-period S`` has the sim publish a rendered frame of env 0 on 
 Rendering changes nothing in the run either (tests/ros/test_image.py).
 
 Executor: :class:`acpo_msgs_py.executor.LeanExecutor`, rclpy's ``SingleThreadedExecutor``
-with a cached wait set (a third of its time per lock-step message). The learner trains on its
+with a cached wait set (2.5x less time per lock-step round trip). The learner trains on its
 own update thread, so message, parameter and lifecycle callbacks are served during an update
 (what a ``MultiThreadedExecutor`` with an update callback group would be for). rclpy 7.1.6's
 ``MultiThreadedExecutor`` was measured and rejected here (2 cores): it cost about twice as
