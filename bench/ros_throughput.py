@@ -10,7 +10,8 @@ Three ways to train the same task, N and algorithm config, each for ``--epochs``
 
 ``--executors lean rclpy`` runs the two graph modes once per executor (``ACPO_EXECUTOR``:
 :class:`acpo_msgs_py.executor.LeanExecutor`, the default, and rclpy's
-``SingleThreadedExecutor``), alternating, so their ratio comes from one run.
+``SingleThreadedExecutor``), alternating, so their ratio comes from one run; ``--reps R``
+repeats the whole sequence R times (each ratio against the same repetition's offline run).
 
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
@@ -107,6 +108,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--steps-per-epoch", type=int, default=20_000)
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    parser.add_argument("--reps", type=int, default=1, help="repetitions of the whole sequence")
     parser.add_argument(
         "--executors", nargs="+", default=["lean"], choices=["lean", "rclpy"],
         help="ACPO_EXECUTOR values to run the graph modes with",
@@ -120,10 +122,10 @@ def main() -> None:
         f"task {args.task}, {args.algorithm} (default config, steps_per_epoch "
         f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
     )
-    results = {}
-    runs = [(mode, None) for mode in args.modes if mode == "offline"]
-    runs += [(m, e) for e in args.executors for m in args.modes if m != "offline"]
-    for mode, executor in runs:
+    results: dict[str, list[dict[str, float]]] = {}
+    one_rep = [(mode, None) for mode in args.modes if mode == "offline"]
+    one_rep += [(m, e) for e in args.executors for m in args.modes if m != "offline"]
+    for mode, executor in one_rep * args.reps:  # repetitions alternate the whole sequence
         if executor is not None:
             os.environ["ACPO_EXECUTOR"] = executor
         label = mode if executor is None or len(args.executors) == 1 else f"{mode} ({executor})"
@@ -138,18 +140,24 @@ def main() -> None:
         )
         start = time.perf_counter()
         records = MODES[mode](run, cfg)
-        results[label] = summarize(records)
-        results[label]["wall_s"] = time.perf_counter() - start
+        result = summarize(records)
+        result["wall_s"] = time.perf_counter() - start
+        results.setdefault(label, []).append(result)
         shutil.rmtree(run_dir, ignore_errors=True)
+    # Ratios per repetition (each against the offline run of the same repetition).
     base = results.get("offline")
-    print("| mode | training steps/s | rollout steps/s | epoch s | ratio to offline | wall s |")
-    print("|---|---|---|---|---|---|")
-    for mode, r in results.items():
-        ratio = f"{r['fps'] / base['fps']:.2f}" if base else "-"
-        print(
-            f"| {mode} | {r['fps']:.0f} | {r['rollout_fps']:.0f} | {r['epoch_s']:.2f} "
-            f"| {ratio} | {r['wall_s']:.0f} |"
-        )
+    print("| mode | training steps/s (each rep) | rollout steps/s | ratio to offline (each rep) "
+          "| mean ratio |")  # fmt: skip
+    print("|---|---|---|---|---|")
+    for mode, reps in results.items():
+        fps = ", ".join(f"{r['fps']:.0f}" for r in reps)
+        rollout = ", ".join(f"{r['rollout_fps']:.0f}" for r in reps)
+        if base:
+            ratios = [r["fps"] / b["fps"] for r, b in zip(reps, base, strict=True)]
+            each, mean = ", ".join(f"{x:.2f}" for x in ratios), f"{np.mean(ratios):.2f}"
+        else:
+            each = mean = "-"
+        print(f"| {mode} | {fps} | {rollout} | {each} | {mean} |")
 
 
 if __name__ == "__main__":

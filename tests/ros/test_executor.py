@@ -184,3 +184,26 @@ def test_the_wait_set_is_kept_between_turns(ctx):
     executor.spin_once(timeout_sec=0)
     assert executor._plan is not plan
     executor.shutdown()
+
+
+@pytest.mark.parametrize("executor_class", EXECUTORS)
+def test_qos_events_are_still_reported(ctx, executor_class):
+    """The lean executor polls QoS-event handlers every EVENT_PERIOD, not every turn: an
+    incompatible pair is still reported, on a node that is busy with messages meanwhile."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    node = make_node(ctx, "n", start_parameter_services=False)
+    events: list[object] = []
+    callbacks = SubscriptionEventCallbacks(incompatible_qos=events.append)
+    node.create_subscription(Int32, "qos", lambda m: None, QOS, event_callbacks=callbacks)
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    node.create_publisher(Int32, "qos", best_effort)  # reliable reader, best-effort writer
+    busy = node.create_publisher(Int32, "busy", QOS)
+    node.create_subscription(Int32, "busy", lambda m: busy.publish(m), QOS)
+    executor = executor_class(context=ctx[0])
+    executor.add_node(node)
+    matched(executor, busy)
+    busy.publish(Int32(data=1))  # a message always in flight: every turn has work
+    spin_until(executor, lambda: len(events) > 0)
+    executor.shutdown()

@@ -13,6 +13,10 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
 * the wait set and the entered handles are **kept** while the nodes' entities stay the same
   (a tuple of their ids, checked every turn), and rebuilt when any is added or removed;
 * the timeout is the wait's own, not a timer;
+* QoS-event handlers (rclpy's ``EventHandler``: incompatible QoS or type, liveliness, ...)
+  join the wait set at most every :data:`EVENT_PERIOD` s, not on every turn: an event stays
+  ready in rcl until it is taken, so it is reported late by that much at most, and the
+  lock-step turn does not poll the graph's ~27 handlers twice per vector step;
 * a **subscription with a plain function** as its callback is taken and called directly, in
   its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler.
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
@@ -30,11 +34,13 @@ from __future__ import annotations
 
 import inspect
 import os
+import time
 from collections import deque
 from collections.abc import Callable
 from contextlib import ExitStack
 from typing import Any
 
+from rclpy.event_handler import EventHandler
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import (
     ConditionReachedException,
@@ -47,6 +53,9 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.subscription import Subscription
 from rclpy.utilities import timeout_sec_to_nsec
 from rclpy.waitable import NumberOfEntities
+
+#: Seconds between two turns whose wait set includes the QoS-event handlers.
+EVENT_PERIOD = 0.1
 
 
 class _Plan:
@@ -64,6 +73,8 @@ class _Plan:
         self.waitables: list[tuple[Any, Any]] = []
         # Subscriptions served directly: a plain-function callback (not a coroutine).
         self.direct: set[int] = set()
+        self.polled: list[tuple[Any, Any]] = []  # the waitables in this turn's wait set
+        self.events_due = 0.0  # time.monotonic() of the next turn that polls QoS events
         count = NumberOfEntities()
         try:
             for node in nodes:
@@ -112,6 +123,7 @@ class _Plan:
         except BaseException:
             self.stack.close()
             raise
+        self.not_events = [w for w in self.waitables if not isinstance(w[0], EventHandler)]
         for sub, _ in self.subs:
             if sub._callback_type is Subscription.CallbackType.MessageOnly and not (
                 inspect.iscoroutinefunction(sub.callback)
@@ -135,7 +147,13 @@ class _Plan:
             ws.add_guard_condition(gc.handle)
         for gc in self.guards:
             ws.add_guard_condition(gc.handle)
-        for waitable, _ in self.waitables:
+        now = time.monotonic()
+        if now >= self.events_due:
+            self.events_due = now + EVENT_PERIOD
+            self.polled = self.waitables
+        else:
+            self.polled = self.not_events
+        for waitable, _ in self.polled:
             waitable.add_to_wait_set(ws)
         ws.wait(timeout_nsec)
 
@@ -216,7 +234,7 @@ class LeanExecutor(SingleThreadedExecutor):
             if gc.handle.pointer in guards_ready:
                 gc._executor_triggered = True
         ready = self._ready
-        for waitable, node in plan.waitables:
+        for waitable, node in plan.polled:
             if waitable.is_ready(ws) and waitable.callback_group.can_execute(waitable):
                 ready.append(
                     (self._make_handler(waitable, node, self._take_waitable), waitable, node)
