@@ -11,7 +11,9 @@ Three ways to train the same task, N and algorithm config, each for ``--epochs``
 ``--executors lean rclpy`` runs the two graph modes once per executor (``ACPO_EXECUTOR``:
 :class:`acpo_msgs_py.executor.LeanExecutor`, the default, and rclpy's
 ``SingleThreadedExecutor``), alternating, so their ratio comes from one run; ``--reps R``
-repeats the whole sequence R times (each ratio against the same repetition's offline run).
+repeats the whole sequence R times (each ratio against the same repetition's offline run);
+``--inspection on off`` runs the graph modes with and without the sim's per-step
+``sim/reward`` and ``sim/cost`` topics.
 
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
@@ -61,11 +63,15 @@ def offline(run: RunConfig, cfg) -> list[dict]:
     return train(run, cfg)
 
 
+#: Sim node options of the graph modes (``--inspection off``: no per-step sim/reward, sim/cost).
+SIM_OPTIONS: dict[str, bool] = {}
+
+
 def composed(run: RunConfig, cfg) -> list[dict]:
     ctx = Context()
     rclpy.init(context=ctx)
     try:
-        return run_stack(run, cfg, "/bench", ctx, timeout_sec=3600)
+        return run_stack(run, cfg, "/bench", ctx, timeout_sec=3600, sim_options=SIM_OPTIONS)
     finally:
         rclpy.shutdown(context=ctx)
 
@@ -78,6 +84,8 @@ def three_processes(run: RunConfig, cfg) -> list[dict]:
         "steps_per_epoch": cfg.steps_per_epoch,
     }
 
+    sim_options = {k: str(v).lower() for k, v in SIM_OPTIONS.items()}
+
     def args(**params) -> str:
         return "--ros-args -r __ns:=/bench3 " + " ".join(f"-p {k}:={v}" for k, v in params.items())
 
@@ -85,7 +93,7 @@ def three_processes(run: RunConfig, cfg) -> list[dict]:
     netns = os.geteuid() == 0 and shutil.which("unshare") and shutil.which("ip")
     script = f"""
         {"ip link set lo up" if netns else ":"}
-        {shlex.quote(str(BIN / "sim_node"))} {args(**shared)} > sim.log 2>&1 & S=$!
+        {shlex.quote(str(BIN / "sim_node"))} {args(**shared, **sim_options)} > sim.log 2>&1 & S=$!
         {shlex.quote(str(BIN / "policy_executor"))} {args(steps_per_epoch=cfg.steps_per_epoch)} \
             > executor.log 2>&1 & E=$!
         {shlex.quote(str(BIN / "learner_node"))} {learner} > learner.log 2>&1
@@ -110,6 +118,10 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--reps", type=int, default=1, help="repetitions of the whole sequence")
     parser.add_argument(
+        "--inspection", nargs="+", default=["on"], choices=["on", "off"],
+        help="the sim's per-step sim/reward and sim/cost topics in the graph modes",
+    )  # fmt: skip
+    parser.add_argument(
         "--executors", nargs="+", default=["lean"], choices=["lean", "rclpy"],
         help="ACPO_EXECUTOR values to run the graph modes with",
     )  # fmt: skip
@@ -123,12 +135,22 @@ def main() -> None:
         f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
     )
     results: dict[str, list[dict[str, float]]] = {}
-    one_rep = [(mode, None) for mode in args.modes if mode == "offline"]
-    one_rep += [(m, e) for e in args.executors for m in args.modes if m != "offline"]
-    for mode, executor in one_rep * args.reps:  # repetitions alternate the whole sequence
+    one_rep = [(mode, None, None) for mode in args.modes if mode == "offline"]
+    one_rep += [
+        (m, e, i)
+        for e in args.executors
+        for i in args.inspection
+        for m in args.modes
+        if m != "offline"
+    ]
+    for mode, executor, inspection in one_rep * args.reps:  # reps alternate the sequence
+        label = mode
         if executor is not None:
             os.environ["ACPO_EXECUTOR"] = executor
-        label = mode if executor is None or len(args.executors) == 1 else f"{mode} ({executor})"
+            SIM_OPTIONS["inspection"] = inspection == "on"
+            tags = [executor] if len(args.executors) > 1 else []
+            tags += [f"inspection {inspection}"] if len(args.inspection) > 1 else []
+            label = f"{mode} ({', '.join(tags)})" if tags else mode
         run_dir = tempfile.mkdtemp(prefix=f"ros-bench-{mode}-")
         run = RunConfig(
             task=args.task,

@@ -431,3 +431,49 @@ def test_learner_cleanup_then_configure_again_trains_to_the_end(tmp_path, contex
             node.destroy_node()
     got = read_metrics(tmp_path / "graph")
     assert_same_run(offline, got, tmp_path / "offline", tmp_path / "graph")
+
+
+def test_per_step_reward_and_cost_reach_a_reader(tmp_path, context):
+    """The sim publishes sim/reward and sim/cost only while a reader is matched (they are
+    volatile: no one else would get them). A reader that joins gets one message per vector
+    step from then on, in order, with the step's seq, and the run is what it would be."""
+    ns = "/inspect"
+    run = run_config(tmp_path / "run")
+    overrides = node_parameters(run, small_config())
+    learner = LearnerNode(parameter_overrides=overrides["learner"], namespace=ns, context=context)
+    from safe_sim_bridge.sim_node import SimNode
+
+    sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
+    assert bring_up(learner) and bring_up(sim)
+    probe = rclpy.create_node("probe", context=context)
+    got: dict[str, list] = {"reward": [], "cost": []}
+    for key in got:
+        probe.create_subscription(
+            codec.message_class(TOPICS[key].msg_type),
+            resolve(key, ns),
+            got[key].append,
+            qos_for(key),
+        )
+    executor = SingleThreadedExecutor(context=context)
+    acting = PolicyExecutor(
+        namespace=ns, context=context, parameter_overrides=overrides["executor"]
+    )
+    try:
+        for node in (learner, sim, probe):
+            executor.add_node(node)
+        pub = sim._pubs["reward"]
+        assert _spin_until(executor, lambda: pub.get_subscription_count() > 0)
+        executor.add_node(acting)
+        assert _spin_until(executor, lambda: len(got["reward"]) >= 50 and len(got["cost"]) >= 50)
+        rewards = [codec.decode_reward(m, run.num_envs) for m in got["reward"]]
+        costs = [codec.decode_cost(m, run.num_envs) for m in got["cost"]]
+        seqs = [h.seq for h, _ in rewards]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        assert [h.seq for h, _ in costs][: len(seqs)] == seqs[: len(costs)]
+        assert all(r.shape == (run.num_envs,) for _, r in rewards)
+        assert all(c.shape[0] == run.num_envs for _, c in costs)
+    finally:
+        learner.close()
+        executor.remove_node(acting)
+        for node in (acting, learner, sim, probe):
+            node.destroy_node()

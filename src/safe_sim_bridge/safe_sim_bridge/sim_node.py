@@ -396,12 +396,16 @@ class SimNode(LifecycleNode):
         sim_id, version = sim.config.sim_id, int(sim.version)
         ids = {"learner": sim.learner, "sha": sim.sha, "attempt": sim.attempt, "node": sim.node}
         if self.options.inspection:
-            self._pubs["reward"].publish(
-                codec.encode_reward(out.reward, out.seq, version, sim_id, **ids)
-            )
-            self._pubs["cost"].publish(
-                codec.encode_cost(out.cost, out.seq, version, sim_id, **ids)
-            )
+            # Encoded and published only while a reader is matched: these topics are volatile,
+            # so DDS would deliver the message to no one else (the lock-step rollout runs ~20 %
+            # faster without them; bench/RESULTS.md).
+            reward_pub, cost_pub = self._pubs["reward"], self._pubs["cost"]
+            if reward_pub.get_subscription_count():
+                reward_pub.publish(
+                    codec.encode_reward(out.reward, out.seq, version, sim_id, **ids)
+                )
+            if cost_pub.get_subscription_count():
+                cost_pub.publish(codec.encode_cost(out.cost, out.seq, version, sim_id, **ids))
         if out.chunk is not None:
             c = out.chunk
             self._last_chunk = chunk_msg = codec.encode_transitions(
