@@ -190,18 +190,24 @@ def _spin_until(executor, predicate, timeout: float = 20.0) -> bool:
     return False
 
 
+def _learner_sim_and_probe(tmp_path, context, ns: str):
+    """A learner and a sim brought up in ``ns`` (no executor yet), and a plain probe node."""
+    from safe_sim_bridge.sim_node import SimNode
+
+    run = run_config(tmp_path / "run")
+    overrides = node_parameters(run, small_config())
+    learner = LearnerNode(parameter_overrides=overrides["learner"], namespace=ns, context=context)
+    sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
+    assert bring_up(learner) and bring_up(sim)
+    probe = rclpy.create_node("probe", context=context)
+    return run, overrides, learner, sim, probe
+
+
 def test_topics_types_and_qos_match_the_contract_and_late_joiners_get_the_policy(
     tmp_path, context
 ):
     ns = "/contract"
-    run = run_config(tmp_path / "run")
-    overrides = node_parameters(run, small_config())
-    learner = LearnerNode(parameter_overrides=overrides["learner"], namespace=ns, context=context)
-    from safe_sim_bridge.sim_node import SimNode
-
-    sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
-    assert bring_up(learner) and bring_up(sim)
-    probe = rclpy.create_node("probe", context=context)
+    _, overrides, learner, sim, probe = _learner_sim_and_probe(tmp_path, context, ns)
     executor = SingleThreadedExecutor(context=context)
     for node in (learner, sim, probe):
         executor.add_node(node)
@@ -438,14 +444,7 @@ def test_per_step_reward_and_cost_reach_a_reader(tmp_path, context):
     volatile: no one else would get them). A reader that joins gets one message per vector
     step from then on, in order, with the step's seq, and the run is what it would be."""
     ns = "/inspect"
-    run = run_config(tmp_path / "run")
-    overrides = node_parameters(run, small_config())
-    learner = LearnerNode(parameter_overrides=overrides["learner"], namespace=ns, context=context)
-    from safe_sim_bridge.sim_node import SimNode
-
-    sim = SimNode(namespace=ns, context=context, parameter_overrides=overrides["sim"])
-    assert bring_up(learner) and bring_up(sim)
-    probe = rclpy.create_node("probe", context=context)
+    run, overrides, learner, sim, probe = _learner_sim_and_probe(tmp_path, context, ns)
     got: dict[str, list] = {"reward": [], "cost": []}
     for key in got:
         probe.create_subscription(
