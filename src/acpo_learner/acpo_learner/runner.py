@@ -489,6 +489,7 @@ class TrainingSession:
             self.lock.release()
             raise
         self.saved_epoch = self.algo.epoch
+        self.written_epoch = self.algo.epoch  # the last epoch whose record is in metrics.jsonl
         self.updating = False
 
     def _open(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
@@ -567,6 +568,7 @@ class TrainingSession:
     def end_epoch(self, record: dict[str, Any]) -> None:
         """Write the (completed) record and, when due, a checkpoint."""
         self.writer.write(record)
+        self.written_epoch = self.algo.epoch
         if self.algo.epoch % self.run.checkpoint_every == 0 or self.done:
             self.save()
 
@@ -580,7 +582,10 @@ class TrainingSession:
     def close(self) -> None:
         """Final checkpoint (if due), close the files, release the run directory's lock."""
         try:
-            if not self.updating and self.algo.epoch > self.saved_epoch:
+            # Only an epoch whose record was written: a signal between update() and
+            # end_epoch() must not leave a checkpoint ahead of metrics.jsonl (resume redoes it).
+            written = self.algo.epoch == self.written_epoch
+            if not self.updating and written and self.algo.epoch > self.saved_epoch:
                 self.save()
         finally:
             try:
