@@ -54,6 +54,8 @@ from rclpy.subscription import Subscription
 from rclpy.utilities import timeout_sec_to_nsec
 from rclpy.waitable import NumberOfEntities
 
+_KINDS = ("subscriptions", "timers", "clients", "services", "guards", "waitables")
+
 #: Seconds between two turns whose wait set includes the QoS-event handlers.
 EVENT_PERIOD = 0.1
 
@@ -172,6 +174,13 @@ class LeanExecutor(SingleThreadedExecutor):
         self._plan: _Plan | None = None
         self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
         self._served_tasks = False
+        self._takes = {
+            "sub": self._take_subscription,
+            "timer": self._take_timer,
+            "guard": self._take_guard_condition,
+            "client": self._take_client,
+            "service": self._take_service,
+        }
 
     # ----------------------------------------------------------------- the wait
     def _key(self, nodes: list[Any]) -> tuple:
@@ -179,20 +188,16 @@ class LeanExecutor(SingleThreadedExecutor):
         progress (a coroutine callback, a handler not yet run) some entities may not run: then
         which may, as rclpy's ``can_execute`` says, is part of the key too."""
         key: list[Any] = []
-        kinds = ("subscriptions", "timers", "clients", "services", "guards", "waitables")
-        if self._tasks:
-            ok = self.can_execute
-            for node in nodes:
-                key.append(id(node))
-                for kind in kinds:
-                    key.extend(id(e) if ok(e) else None for e in getattr(node, kind))
-                    key.append(kind)
-        else:  # nothing runs now (single thread, no task): every entity may run
-            for node in nodes:
-                key.append(id(node))
-                for kind in kinds:
-                    key.extend(map(id, getattr(node, kind)))
-                    key.append(kind)
+        ok = self.can_execute if self._tasks else None  # no task: every entity may run
+        for node in nodes:
+            key.append(id(node))
+            for kind in _KINDS:
+                entities = getattr(node, kind)
+                if ok is None:
+                    key.extend(map(id, entities))
+                else:
+                    key.extend(id(e) if ok(e) else None for e in entities)
+                key.append(kind)
         return tuple(key)
 
     def _wait_once(self, timeout_sec: Any, condition: Callable[[], bool]) -> None:
@@ -255,12 +260,6 @@ class LeanExecutor(SingleThreadedExecutor):
         for srv, node in plan.services:
             if srv.handle.pointer in services_ready:
                 by_node.setdefault(id(node), []).append(("service", srv, node))
-        take = {
-            "timer": self._take_timer,
-            "guard": self._take_guard_condition,
-            "client": self._take_client,
-            "service": self._take_service,
-        }
         for node in nodes:
             for kind, entity, owner in by_node.get(id(node), ()):
                 if not entity.callback_group.can_execute(entity):
@@ -268,7 +267,7 @@ class LeanExecutor(SingleThreadedExecutor):
                 if kind == "sub" and id(entity) in plan.direct:
                     ready.append((_DirectTake(entity), entity, owner))
                 else:
-                    fn = self._take_subscription if kind == "sub" else take[kind]
+                    fn = self._takes[kind]
                     ready.append((self._make_handler(entity, owner, fn), entity, owner))
         if not ready:
             raise TimeoutException()
