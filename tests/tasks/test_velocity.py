@@ -150,23 +150,16 @@ def test_env_uses_its_threshold(task: VelocityTask, make_env: MakeEnv) -> None:
     assert make_env(task.task_id).unwrapped.velocity_threshold == task.threshold
 
 
-def _v4_base(env: gymnasium.Env) -> type:
-    """The gymnasium v4 class our env subclasses (its ``step`` is what the mixin wraps)."""
-    for cls in type(env.unwrapped).__mro__:
-        if cls.__module__.startswith("gymnasium.envs.mujoco.") and cls.__module__.endswith("_v4"):
-            return cls
-    raise AssertionError(f"{type(env.unwrapped)} does not subclass a gymnasium v4 env")
-
-
 def _step_with_velocity(env: gymnasium.Env, x_velocity: float, y_velocity: float) -> dict:
-    """Step ``env`` with the v4 step replaced by one that reports the given velocities."""
+    """Step ``env`` with the v4 step replaced by one that reports the given velocities (the
+    mixin calls it as ``_v4_step``; HalfCheetah's is its own inlined copy of the v4 step)."""
     unwrapped = env.unwrapped
 
     def fake_v4_step(self: Any, action: np.ndarray) -> tuple:
         info = {"x_velocity": x_velocity, "y_velocity": y_velocity}
         return self._get_obs(), 0.0, False, False, info
 
-    with mock.patch.object(_v4_base(env), "step", fake_v4_step):
+    with mock.patch.object(type(unwrapped), "_v4_step", fake_v4_step):
         *_, info = unwrapped.step(np.zeros(env.action_space.shape))
     return info
 
@@ -286,24 +279,28 @@ def test_v3_uniform_random_policy_reference(task_id: str, expected_cost: float) 
 
 
 @over_velocity_tasks
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_v3_same_as_v4_and_cost_rule_on_random_rollout(
-    task: VelocityTask, make_env: MakeEnv
+    task: VelocityTask, dtype: type, make_env: MakeEnv
 ) -> None:
     """tasks.md V3 / §1.1: with the same seed and actions, our obs, reward and flags are
     identical to gymnasium ``<Robot>-v4``'s and every v4 info value is passed through; at every
     step cost == (x_velocity > thr), or hypot(x, y) > thr for Ant/Humanoid, computed from the
-    v4 env's own info. COMPARE_STEPS steps across episodes (both reset on episode end)."""
+    v4 env's own info. COMPARE_STEPS steps across episodes (both reset on episode end), with
+    actions in float32 (the policy's) and float64 (the vector's scaled actions): HalfCheetah's
+    inlined v4 step must do the same float operations on each."""
     ours, reference = make_env(task.task_id), make_env(task.v4_id)
     obs, _ = ours.reset(seed=5)
     obs_ref, _ = reference.reset(seed=5)
     np.testing.assert_array_equal(obs, obs_ref)
     rng = np.random.default_rng(5)
     for t in range(COMPARE_STEPS):
-        action = rng.uniform(ours.action_space.low, ours.action_space.high).astype(np.float32)
+        action = rng.uniform(ours.action_space.low, ours.action_space.high).astype(dtype)
         obs, reward, terminated, truncated, info = ours.step(action)
         obs_ref, reward_ref, terminated_ref, truncated_ref, info_ref = reference.step(action)
         np.testing.assert_array_equal(obs, obs_ref, err_msg=f"obs differ at step {t}")
         assert reward == reward_ref, f"step {t}"
+        assert type(reward) is type(reward_ref), f"reward dtype at step {t}"
         assert (terminated, truncated) == (terminated_ref, truncated_ref), f"step {t}"
         for key, value in info_ref.items():
             np.testing.assert_array_equal(info[key], value, err_msg=f"info[{key!r}] at {t}")
@@ -311,6 +308,15 @@ def test_v3_same_as_v4_and_cost_rule_on_random_rollout(
         np.testing.assert_array_equal(info["cost"], [expected], err_msg=f"cost at step {t}")
         if terminated or truncated:
             np.testing.assert_array_equal(ours.reset()[0], reference.reset()[0])
+
+
+@over_velocity_tasks
+def test_wrong_action_shape_is_refused_as_by_v4(task: VelocityTask, make_env: MakeEnv) -> None:
+    """An action of the wrong length raises v4's ValueError (HalfCheetah's inlined step too)."""
+    env = make_env(task.task_id)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="Action dimension mismatch"):
+        env.unwrapped.step(np.zeros(task.act_dim + 1))
 
 
 # --------------------------------------------------------------------------------------------

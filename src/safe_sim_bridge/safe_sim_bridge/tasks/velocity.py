@@ -19,12 +19,19 @@ action, as in v4.
 
 ``info`` carries ``cost`` (shape ``(1,)``), ``speed`` (the value compared with the threshold)
 and the reward terms named by ``reward_term_keys``, which add up to the reward.
+
+HalfCheetah steps through its own copy of the v4 step (:meth:`SafetyHalfCheetahVelocityEnv.
+_v4_step`): the same MuJoCo calls and the same float operations in the same order, without
+the layers of Python calls between them, which cost about a third of the step (the env is the
+rollout's main cost and HalfCheetah the benchmark task). ``tests/tasks/test_velocity.py``
+checks it against gymnasium's ``HalfCheetah-v4`` bit for bit.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.ant_v4 import AntEnv
 from gymnasium.envs.mujoco.half_cheetah_v4 import HalfCheetahEnv
@@ -72,8 +79,12 @@ class _SafeVelocityMixin:
     def _add_reward_terms(self, action: np.ndarray, info: dict[str, Any]) -> None:
         """Hook for envs whose v4 info lacks the reward terms (default: nothing to add)."""
 
+    def _v4_step(self, action):
+        """The gymnasium v4 env's step (the next class in the method resolution order)."""
+        return super().step(action)
+
     def step(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
+        obs, reward, terminated, truncated, info = self._v4_step(action)
         self._add_reward_terms(action, info)
         speed = self._speed(info)
         info["speed"] = speed
@@ -103,6 +114,38 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
 
     robot = "HalfCheetah"
     reward_term_keys = ("reward_run", "reward_ctrl")
+
+    def _v4_step(self, action):
+        """``HalfCheetahEnv.step`` of gymnasium 1.x, inlined: ``do_simulation``'s shape check
+        and MuJoCo calls, the ``dt`` property, ``control_cost`` and ``_get_obs`` with the same
+        operations on the same dtypes (``np.add.reduce`` is what ``np.sum`` calls)."""
+        model, data = self.model, self.data
+        if np.shape(action) != (model.nu,):
+            raise ValueError(
+                f"Action dimension mismatch. Expected {(model.nu,)}, found {np.shape(action)}"
+            )
+        qpos = data.qpos
+        x_position_before = qpos[0]
+        data.ctrl[:] = action
+        mujoco.mj_step(model, data, nstep=self.frame_skip)
+        mujoco.mj_rnePostConstraint(model, data)
+        x_position_after = qpos[0]
+        x_velocity = (x_position_after - x_position_before) / (
+            model.opt.timestep * self.frame_skip
+        )
+        ctrl_cost = self._ctrl_cost_weight * np.add.reduce(np.square(action))
+        forward_reward = self._forward_reward_weight * x_velocity
+        position = qpos[1:] if self._exclude_current_positions_from_observation else qpos
+        observation = np.concatenate((position, data.qvel))
+        info = {
+            "x_position": x_position_after,
+            "x_velocity": x_velocity,
+            "reward_run": forward_reward,
+            "reward_ctrl": -ctrl_cost,
+        }
+        if self.render_mode == "human":
+            self.render()
+        return observation, forward_reward - ctrl_cost, False, False, info
 
 
 class SafetyAntVelocityEnv(_SafeVelocityMixin, AntEnv):
