@@ -137,18 +137,20 @@ def gaussian_fisher_vector_product(
     def fvp(v: torch.Tensor) -> torch.Tensor:
         chunks = [c.view_as(p) for c, p in zip(v.split(sizes), params, strict=True)]
         dw, db = [chunks[i] for i in at_w], [chunks[i] for i in at_b]
+        # In place where a product's result is not needed again (the same arithmetic, fewer
+        # (N, 64) buffers allocated per product).
         tangent = torch.addmm(db[0], outputs[0], dw[0])  # J v, layer by layer
         for i in range(1, layers):
             tangent = torch.addmm(db[i], outputs[i], dw[i]).addmm_(
-                tangent * slopes[i - 1], weights[i]
+                tangent.mul_(slopes[i - 1]), weights[i]
             )
-        grad = tangent * scale
+        grad = tangent.mul_(scale)
         out: list[torch.Tensor] = [chunks[at_std] * 2.0] * len(params)
         for i in range(layers - 1, -1, -1):  # Jᵀ (σ⁻² J v / N)
             out[at_w[i]] = outputs[i].T @ grad
             out[at_b[i]] = grad.sum(0)
             if i:
-                grad = (grad @ weights[i].T) * slopes[i - 1]
+                grad = (grad @ weights[i].T).mul_(slopes[i - 1])
         return torch.cat([o.reshape(-1) for o in out]) + damping * v
 
     return fvp
