@@ -7,6 +7,7 @@ entities added and removed while spinning, timers, services and clients, corouti
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -183,6 +184,33 @@ def test_the_wait_set_is_kept_between_turns(ctx):
     node.create_subscription(Int32, "other", lambda m: None, QOS)
     executor.spin_once(timeout_sec=0)
     assert executor._plan is not plan
+    executor.shutdown()
+
+
+@pytest.mark.parametrize("executor_class", EXECUTORS)
+def test_a_subscription_made_by_another_thread_during_a_wait_is_served(ctx, executor_class):
+    """LeanExecutor re-reads the nodes' entities only after rclpy wakes it: a subscription
+    created by another thread while a wait is in progress (the case the wake covers) gets its
+    messages, and so does one created between two turns."""
+    node = make_node(ctx, "n", start_parameter_services=False)
+    pub = node.create_publisher(Int32, "late", QOS)
+    executor = executor_class(context=ctx[0])
+    executor.add_node(node)
+    got: list[int] = []
+    maker = threading.Timer(
+        0.2, lambda: node.create_subscription(Int32, "late", lambda m: got.append(m.data), QOS)
+    )
+    maker.start()
+    executor.spin_once(timeout_sec=5.0)  # woken by the creation, not timed out
+    maker.join()
+    matched(executor, pub)
+    pub.publish(Int32(data=7))
+    spin_until(executor, lambda: got == [7])
+    also: list[int] = []
+    node.create_subscription(Int32, "late", lambda m: also.append(m.data), QOS)
+    spin_until(executor, lambda: pub.get_subscription_count() == 2)
+    pub.publish(Int32(data=8))
+    spin_until(executor, lambda: got == [7, 8] and also == [8])
     executor.shutdown()
 
 

@@ -11,7 +11,10 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
 :class:`LeanExecutor` is that executor with three changes, nothing else:
 
 * the wait set and the entered handles are **kept** while the nodes' entities stay the same
-  (a tuple of their ids, checked every turn), and rebuilt when any is added or removed;
+  (a tuple of their ids), and rebuilt when any is added or removed. rclpy wakes the executor
+  (its guard condition) after every change to a node's entities and to the executor's nodes,
+  so the tuple is checked only after such a wake, while a task is in progress, or when the
+  node list differs, not on every turn;
 * the timeout is the wait's own, not a timer;
 * QoS-event handlers (rclpy's ``EventHandler``: incompatible QoS or type, liveliness, ...)
   join the wait set at most every :data:`EVENT_PERIOD` s, not on every turn: an event stays
@@ -65,6 +68,7 @@ class _Plan:
 
     def __init__(self, executor: LeanExecutor, nodes: list[Any], key: tuple) -> None:
         self.key = key
+        self.nodes = nodes
         self.stack = ExitStack()
         self.subs: list[tuple[Any, Any]] = []  # (subscription, node)
         self.timers: list[tuple[Any, Any]] = []
@@ -172,6 +176,7 @@ class LeanExecutor(SingleThreadedExecutor):
     def __init__(self, *, context: Any = None) -> None:
         super().__init__(context=context)
         self._plan: _Plan | None = None
+        self._recheck = True  # the entities may have changed since the plan was made
         self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
         self._served_tasks = False
         self._takes = {
@@ -218,13 +223,26 @@ class LeanExecutor(SingleThreadedExecutor):
             if self._ready:
                 return
         self._served_tasks = False
-        key = self._key(nodes)
-        if self._plan is None or self._plan.key != key:
-            self._drop_plan()
-            self._plan = _Plan(self, nodes, key)
-        plan = self._plan
         timeout = getattr(timeout_sec, "timeout", timeout_sec)
-        plan.wait(timeout_sec_to_nsec(timeout))
+        self._collect(nodes, timeout_sec_to_nsec(timeout))
+        if not self._ready and self._recheck:
+            # Woken by a change of entities with nothing to run: what the new plan finds ready
+            # now is served in this turn, as rclpy's wait set, built per turn, would.
+            self._collect(list(self.get_nodes()), 0)
+        if not self._ready:
+            raise TimeoutException()
+
+    def _collect(self, nodes: list[Any], timeout_nsec: int) -> None:
+        """Wait on the plan for ``nodes`` (rebuilt if their entities changed); queue what
+        became ready."""
+        plan = self._plan
+        if plan is None or self._recheck or self._tasks or plan.nodes != nodes:
+            key = self._key(nodes)
+            if plan is None or plan.key != key:
+                self._drop_plan()
+                plan = self._plan = _Plan(self, nodes, key)
+            self._recheck = False
+        plan.wait(timeout_nsec)
         if self._is_shutdown:
             raise ShutdownException()
         if not self._context.ok():
@@ -232,6 +250,8 @@ class LeanExecutor(SingleThreadedExecutor):
         ws = plan.wait_set
         subs_ready = set(ws.get_ready_entities("subscription"))
         guards_ready = set(ws.get_ready_entities("guard_condition"))
+        if self._guard is None or self._guard.handle.pointer in guards_ready:
+            self._recheck = True  # woken: an entity or a node may have come or gone
         timers_ready = set(ws.get_ready_entities("timer"))
         clients_ready = set(ws.get_ready_entities("client"))
         services_ready = set(ws.get_ready_entities("service"))
@@ -269,10 +289,9 @@ class LeanExecutor(SingleThreadedExecutor):
                 else:
                     fn = self._takes[kind]
                     ready.append((self._make_handler(entity, owner, fn), entity, owner))
-        if not ready:
-            raise TimeoutException()
 
     def _drop_plan(self) -> None:
+        self._recheck = True
         if self._plan is not None:
             self._plan.close()
             self._plan = None
