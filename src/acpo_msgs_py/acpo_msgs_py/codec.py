@@ -44,6 +44,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
+from acpo_msgs_py import cdr
+
 SCHEMA = "acpo/2"
 MAX_LABEL = 512
 MAX_POLICY_BYTES = 256 * 1024 * 1024
@@ -183,9 +185,15 @@ def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> H
 
 
 def header_kind(msg: Any) -> str:
-    """The ``kind=`` of an array message's label header, unchecked ('' if there is none); the
-    matching ``decode_*`` checks everything."""
-    dims = getattr(getattr(msg, "layout", None), "dim", None)
+    """The ``kind=`` of an array message's label header (a message or its serialized bytes),
+    unchecked ('' if there is none); the matching ``decode_*`` checks everything."""
+    if isinstance(msg, _RAW):
+        try:
+            dims = cdr.unpack_float32_array(msg, MessageError).dims
+        except MessageError:
+            return ""
+    else:
+        dims = getattr(getattr(msg, "layout", None), "dim", None)
     label = dims[0].label if dims else ""
     if not isinstance(label, str) or not label.startswith(f"{SCHEMA} kind="):
         return ""
@@ -198,20 +206,30 @@ def fields_label(fields: Sequence[tuple[str, int]]) -> str:
 
 
 # ------------------------------------------------------------------ float32 arrays
-def _encode_array(header: Header, axes: Sequence[str], values: np.ndarray) -> Float32MultiArray:
+#: What a subscription created with ``raw=True`` delivers: the serialized message.
+_RAW = (bytes, bytearray, memoryview)
+
+
+def _encode_array(
+    header: Header, axes: Sequence[str], values: np.ndarray, raw: bool = False
+) -> Float32MultiArray | bytes:
+    """The message, or with ``raw`` its serialized bytes (:mod:`acpo_msgs_py.cdr`, the same
+    message on the wire, for ``publish(bytes)``)."""
     data = np.ascontiguousarray(values, dtype=np.float32)
     if data.ndim != len(axes):
         raise ValueError(f"{header.kind}: expected {len(axes)} axes, got shape {data.shape}")
     sizes = data.shape
-    dims = [MultiArrayDimension(label=header.label(), size=1, stride=data.size)]
+    dims = [cdr.Dim(header.label(), 1, data.size)]
     strides, stride = [], 1
     for size in reversed(sizes):  # C order: the product of this and every later size
         stride *= int(size)
         strides.append(stride)
     for label, size, stride in zip(axes, sizes, reversed(strides), strict=True):
-        dims.append(MultiArrayDimension(label=label, size=int(size), stride=stride))
+        dims.append(cdr.Dim(label, int(size), stride))
+    if raw:
+        return cdr.pack_float32_array(dims, data)
     msg = Float32MultiArray()
-    msg.layout.dim = dims
+    msg.layout.dim = [MultiArrayDimension(label=d[0], size=d[1], stride=d[2]) for d in dims]
     msg.layout.data_offset = 0
     msg.data = array.array("f", data.tobytes())
     return msg
@@ -221,17 +239,23 @@ def _decode_array(
     msg: Any, kind: str, axes: Sequence[str | None], shape: Sequence[int | None]
 ) -> tuple[Header, np.ndarray, list[str]]:
     """Check the layout against ``axes`` (None: any label, checked by the caller) and
-    ``shape`` (None: any size); return the header, the array and the axis labels."""
-    if not isinstance(msg, Float32MultiArray):
+    ``shape`` (None: any size); return the header, the array and the axis labels. ``msg`` is a
+    ``Float32MultiArray`` or its serialized bytes (a ``raw=True`` subscription's)."""
+    if isinstance(msg, _RAW):
+        decoded = cdr.unpack_float32_array(msg, MessageError)
+        dims, data_offset, data = decoded.dims, decoded.data_offset, decoded.data
+    elif isinstance(msg, Float32MultiArray):
+        dims, data_offset = list(msg.layout.dim), msg.layout.data_offset
+        data = np.frombuffer(msg.data, dtype=np.float32)
+    else:
         raise MessageError(
             f"{kind}: expected std_msgs/Float32MultiArray, got {type(msg).__name__}"
         )
-    dims = list(msg.layout.dim)
     if len(dims) != 1 + len(axes):
         raise MessageError(f"{kind}: layout.dim has {len(dims)} entries, expected {1 + len(axes)}")
     header = parse_header(dims[0].label, kind)
-    if msg.layout.data_offset != 0:
-        raise MessageError(f"{kind}: layout.data_offset is {msg.layout.data_offset}, expected 0")
+    if data_offset != 0:
+        raise MessageError(f"{kind}: layout.data_offset is {data_offset}, expected 0")
     sizes = [int(d.size) for d in dims[1:]]
     labels = [str(d.label) for d in dims[1:]]
     total = math.prod(sizes)
@@ -250,7 +274,6 @@ def _decode_array(
             )
         if d.stride != math.prod(sizes[i - 1 :]):
             raise MessageError(f"{kind}: layout.dim[{i}].stride {d.stride} is not C-order")
-    data = np.frombuffer(msg.data, dtype=np.float32)
     if data.size != total:
         raise MessageError(f"{kind}: data has {data.size} values, layout says {total}")
     return header, data.reshape(sizes), labels
@@ -309,13 +332,20 @@ def _flags(kind: str, name: str, values: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ observation
 def encode_observation(
-    obs: np.ndarray, seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int
+    obs: np.ndarray,
+    seq: int,
+    policy: int,
+    sim: int = 0,
+    step: int = 0,
+    raw: bool = False,
+    **ids: int,
 ):
     """Observations ``(N, obs_dim)`` of one vector step; ``ids``: the protocol identities
-    (``learner``, ``sha``, ``attempt``, ``node``); the ``crc`` of the data is added here."""
+    (``learner``, ``sha``, ``attempt``, ``node``); the ``crc`` of the data is added here.
+    ``raw``: the serialized message (bytes) instead of the message object."""
     data = np.ascontiguousarray(obs, dtype=np.float32)
     header = Header("observation", seq, policy, sim, step, crc=data_crc(data), **ids)
-    return _encode_array(header, ("env", "obs"), data)
+    return _encode_array(header, ("env", "obs"), data, raw)
 
 
 def decode_observation(
@@ -337,14 +367,17 @@ def encode_action(
     policy: int,
     sim: int = 0,
     step: int = 0,
+    raw: bool = False,
     **ids: int,
 ):
     """Actions ``(N, act_dim)`` and their log-probs ``(N,)``, echoing the observation's seq
-    (and its identities and ``crc``; ``node`` is the executor's incarnation)."""
+    (and its identities and ``crc``; ``node`` is the executor's incarnation). ``raw``: the
+    serialized message (bytes)."""
     action = np.asarray(action, np.float32)
     values = np.concatenate([action, np.asarray(logp, np.float32).reshape(-1, 1)], axis=1)
     label = fields_label([("action", action.shape[1]), ("logp", 1)])
-    return _encode_array(Header("action", seq, policy, sim, step, **ids), ("env", label), values)
+    header = Header("action", seq, policy, sim, step, **ids)
+    return _encode_array(header, ("env", label), values, raw)
 
 
 def decode_action(
@@ -360,13 +393,15 @@ def decode_action(
 
 
 # ------------------------------------------------------------------ resync
-def encode_resync(seq: int, policy: int, sim: int = 0, step: int = 0, **ids: int):
+def encode_resync(
+    seq: int, policy: int, sim: int = 0, step: int = 0, raw: bool = False, **ids: int
+):
     """The executor's answer to an observation of an epoch attempt it cannot continue (it
     restarted, or lost its sampling stream): "restart this epoch from its boundary". Sent on
-    ``executor/action``; echoes the observation's header; carries no data."""
-    return _encode_array(
-        Header("resync", seq, policy, sim, step, **ids), ("none",), np.zeros(0, np.float32)
-    )
+    ``executor/action``; echoes the observation's header; carries no data. ``raw``: the
+    serialized message (bytes)."""
+    header = Header("resync", seq, policy, sim, step, **ids)
+    return _encode_array(header, ("none",), np.zeros(0, np.float32), raw)
 
 
 def decode_resync(msg: Any) -> Header:

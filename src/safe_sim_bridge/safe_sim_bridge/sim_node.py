@@ -151,12 +151,13 @@ class SimNode(LifecycleNode):
             qos_for("diagnostics"),
         )
         self._subs = [
-            self.create_subscription(
+            self.create_subscription(  # serialized: the codec reads the bytes (cdr.py)
                 codec.message_class(TOPICS["action"].msg_type),
                 TOPICS["action"].name,
                 self._on_action,
                 qos_for("action"),
                 event_callbacks=quiet_events(False),
+                raw=True,
             ),
             self.create_subscription(
                 codec.message_class(TOPICS["policy"].msg_type),
@@ -383,8 +384,15 @@ class SimNode(LifecycleNode):
     # ------------------------------------------------------------------ publishing
     def _publish_observation(self, obs: Observation, progress: bool = True) -> None:
         sim = self.sim
-        msg = codec.encode_observation(
-            obs.obs, obs.seq, obs.policy, sim.config.sim_id, obs.step, node=sim.node, **obs.ids()
+        msg = codec.encode_observation(  # serialized (cdr.py): no message object per step
+            obs.obs,
+            obs.seq,
+            obs.policy,
+            sim.config.sim_id,
+            obs.step,
+            raw=True,
+            node=sim.node,
+            **obs.ids(),
         )
         self._pubs["observation"].publish(msg)
         self._last_publish = now = time.monotonic()

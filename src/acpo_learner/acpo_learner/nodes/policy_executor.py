@@ -115,12 +115,13 @@ class PolicyExecutor(Node):
                 TOPICS["diagnostics"].name,
                 qos_for("diagnostics"),
             )
-            self.obs_sub = self.create_subscription(
+            self.obs_sub = self.create_subscription(  # serialized: the codec reads the bytes
                 codec.message_class(TOPICS["observation"].msg_type),
                 TOPICS["observation"].name,
                 self._on_observation,
                 qos_for("observation"),
                 event_callbacks=quiet_events(publisher=False),
+                raw=True,
             )
             if self.config.policy_file:
                 self._serve_file(self.config.policy_file)
@@ -220,6 +221,7 @@ class PolicyExecutor(Node):
                 learner=header.learner,
                 sha=header.sha,
                 attempt=header.attempt,
+                raw=True,  # published serialized (acpo_msgs_py/cdr.py)
                 node=self.node,
                 crc=header.crc,
             )
@@ -247,7 +249,13 @@ class PolicyExecutor(Node):
             ids = {"learner": header.learner, "sha": header.sha, "attempt": header.attempt}
             self.action_pub.publish(
                 codec.encode_resync(
-                    header.seq, header.policy, header.sim, header.step, node=self.node, **ids
+                    header.seq,
+                    header.policy,
+                    header.sim,
+                    header.step,
+                    raw=True,
+                    node=self.node,
+                    **ids,
                 )
             )
         elif answer.kind == "wait":
