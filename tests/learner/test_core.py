@@ -150,14 +150,14 @@ def test_advantages_reward_standardized_cost_centered_only():
         action, logp = algo.act(obs)
         algo.record(
             Transition(
-                obs,
-                action,
-                logp,
-                rng.normal(size=4) * 3.0,
-                rng.random((4, 2)) * 5.0,
-                np.zeros(4, bool),
-                rng.random(4) < 0.1,
-                obs,
+                obs=obs,
+                next_obs=obs,
+                action=action,
+                logp=logp,
+                reward=rng.normal(size=4) * 3.0,
+                cost=rng.random((4, 2)) * 5.0,
+                terminated=np.zeros(4, bool),
+                truncated=rng.random(4) < 0.1,
             )
         )
     batch, stats = algo.core.prepare_batch()

@@ -231,14 +231,14 @@ def _fill_epoch(algo, rng: np.random.Generator, cost: float) -> None:
         t += 1
         algo.record(
             Transition(
-                obs,
-                action,
-                logp,
-                rng.normal(size=ENVS),
-                np.full((ENVS, 1), cost),
-                np.zeros(ENVS, bool),
-                np.full(ENVS, t % HORIZON == 0),
-                rng.normal(size=(ENVS, 3)).astype(np.float32),
+                obs=obs,
+                action=action,
+                logp=logp,
+                reward=rng.normal(size=ENVS),
+                cost=np.full((ENVS, 1), cost),
+                terminated=np.zeros(ENVS, bool),
+                truncated=np.full(ENVS, t % HORIZON == 0),
+                next_obs=rng.normal(size=(ENVS, 3)).astype(np.float32),
             )
         )
 

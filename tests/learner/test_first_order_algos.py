@@ -193,14 +193,14 @@ def _feed(algo: Algorithm, seed: int, finish: bool = True, cost_scale: float = 1
         action, logp = algo.act(obs)
         algo.record(
             Transition(
-                obs,
-                action,
-                logp,
-                rng.normal(size=NUM_ENVS).astype(np.float32),
-                (rng.random((NUM_ENVS, k)) * cost_scale).astype(np.float32),
-                (rng.random(NUM_ENVS) < 0.2) & finish,
-                np.zeros(NUM_ENVS, bool),
-                rng.normal(size=(NUM_ENVS, OBS_DIM)).astype(np.float32),
+                obs=obs,
+                action=action,
+                logp=logp,
+                reward=rng.normal(size=NUM_ENVS).astype(np.float32),
+                cost=(rng.random((NUM_ENVS, k)) * cost_scale).astype(np.float32),
+                terminated=(rng.random(NUM_ENVS) < 0.2) & finish,
+                truncated=np.zeros(NUM_ENVS, bool),
+                next_obs=rng.normal(size=(NUM_ENVS, OBS_DIM)).astype(np.float32),
             )
         )
 

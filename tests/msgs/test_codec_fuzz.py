@@ -21,6 +21,7 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
 from acpo_msgs_py import codec
 from acpo_msgs_py.codec import EPISODE_STATUS, METRICS_STATUS, EpisodeRecord, Header, MessageError
+from acpo_msgs_py.transition import FIELDS
 
 FUZZ = settings(
     max_examples=250,
@@ -113,13 +114,13 @@ def header_labels(draw) -> str:
 
 
 def _transition_label(d=2, a=1, k=1) -> str:
-    names = codec._TRANSITION_FIELDS
+    names = FIELDS
     return codec.fields_label(list(zip(names, (d, d, a, 1, 1, k, 1, 1), strict=True)))
 
 
 @st.composite
 def field_lists(draw) -> str:
-    names = [*codec._TRANSITION_FIELDS, "action", "logp", "x", ""]
+    names = [*FIELDS, "action", "logp", "x", ""]
     pairs = draw(
         st.lists(
             st.tuples(

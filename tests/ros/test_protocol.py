@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from acpo_msgs_py.transition import FIELDS
 from safe_sim_bridge.lockstep import (
     Announcement,
     EpochAssembly,
@@ -171,10 +172,15 @@ def chunk_header(step, attempt=1, sim=0, policy=0, learner=11, sha=5):
                               learner=learner, sha=sha))  # fmt: skip
 
 
+def fake_chunk(values: np.ndarray):
+    """A chunk whose every transition field holds ``values`` ``(T, N)``."""
+    return type("C", (), {"steps": len(values), **{name: values for name in FIELDS}})
+
+
 def test_the_assembly_discards_a_dead_attempt_and_hands_over_only_complete_epochs():
     a = EpochAssembly(num_sims=1, steps_per_sim=4)
     a.expect(11, 0, 5)
-    chunk = type("C", (), {"steps": 2, "x": np.arange(4).reshape(2, 2)})
+    chunk = fake_chunk(np.arange(4).reshape(2, 2))
     assert a.add(chunk_header(0), chunk, 2) == ("chunks_accepted", 0)
     assert a.add(chunk_header(2, attempt=2), chunk, 2) == ("chunks_wrong_attempt", 0)
     assert a.add(chunk_header(0, learner=12), chunk, 2) == ("chunks_foreign", 0)
@@ -185,7 +191,7 @@ def test_the_assembly_discards_a_dead_attempt_and_hands_over_only_complete_epoch
     assert not a.ready and a.steps == [2]
     assert a.add(chunk_header(3, attempt=2), chunk, 2) == ("chunks_out_of_order", 0)
     assert a.add(chunk_header(2, attempt=2), chunk, 2) == ("chunks_accepted", 0)
-    assert a.ready and len(list(a.steps_in_order(("x",)))) == 4
+    assert a.ready and a.epoch_block()["obs"].shape == (4, 2)
     assert a.add(chunk_header(2, attempt=2), chunk, 2) == ("chunks_repeated", 0)
     a.expect(11, 1, 8)
     assert a.add(chunk_header(2, attempt=2), chunk, 2) == ("chunks_repeated", 0)
@@ -195,13 +201,14 @@ def test_the_assembly_discards_a_dead_attempt_and_hands_over_only_complete_epoch
 def test_two_sims_are_stitched_step_by_step():
     a = EpochAssembly(num_sims=2, steps_per_sim=2)
     a.expect(11, 0, 5)
-    c0 = type("C", (), {"steps": 2, "x": np.array([[0, 0], [1, 1]])})
-    c1 = type("C", (), {"steps": 2, "x": np.array([[2, 2], [3, 3]])})
+    c0 = fake_chunk(np.array([[0, 0], [1, 1]]))
+    c1 = fake_chunk(np.array([[2, 2], [3, 3]]))
     a.add(chunk_header(0, sim=1), c1, 2)
     assert not a.ready
     a.add(chunk_header(0, sim=0), c0, 2)
-    rows = [s["x"].tolist() for s in a.steps_in_order(("x",))]
-    assert rows == [[0, 0, 2, 2], [1, 1, 3, 3]]
+    block = a.epoch_block()
+    assert sorted(block) == sorted(FIELDS)
+    assert block["reward"].tolist() == [[0, 0, 2, 2], [1, 1, 3, 3]]
 
 
 @pytest.mark.parametrize("timeout", [0.0, 2.0])

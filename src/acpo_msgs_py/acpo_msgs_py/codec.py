@@ -45,6 +45,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
 from acpo_msgs_py import cdr
+from acpo_msgs_py.transition import FIELDS, FLAGS, SCALARS, VALUES, TransitionSpec
 
 SCHEMA = "acpo/2"
 MAX_LABEL = 512
@@ -437,37 +438,20 @@ def decode_cost(
 
 
 # ------------------------------------------------------------------ transitions
-class TransitionChunk(NamedTuple):
-    """``T`` consecutive vector steps of one sim: obs/next_obs ``(T, N, obs_dim)``, action
-    ``(T, N, act_dim)``, logp/reward ``(T, N)``, cost ``(T, N, K)``, terminated/truncated
-    ``(T, N)`` bool. ``next_obs`` is the true final observation where an episode ended.
-    The header's ``seq`` and ``step`` are those of the first step."""
+class TransitionChunk(
+    NamedTuple("_TransitionChunk", [("header", Header), *((name, np.ndarray) for name in FIELDS)])
+):
+    """``T`` consecutive vector steps of one sim: the header, then the fields of
+    :mod:`acpo_msgs_py.transition` with a leading ``T`` axis (obs/next_obs ``(T, N, obs_dim)``,
+    action ``(T, N, act_dim)``, logp/reward ``(T, N)``, cost ``(T, N, K)``,
+    terminated/truncated ``(T, N)`` bool). The header's ``seq`` and ``step`` are those of the
+    first step."""
 
-    header: Header
-    obs: np.ndarray
-    next_obs: np.ndarray
-    action: np.ndarray
-    logp: np.ndarray
-    reward: np.ndarray
-    cost: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
+    __slots__ = ()
 
     @property
     def steps(self) -> int:
         return self.obs.shape[0]
-
-
-_TRANSITION_FIELDS = (
-    "obs",
-    "next_obs",
-    "action",
-    "logp",
-    "reward",
-    "cost",
-    "terminated",
-    "truncated",
-)
 
 
 def encode_transitions(
@@ -485,23 +469,20 @@ def encode_transitions(
     step: int = 0,
     **ids: int,
 ):
-    """Pack ``T`` vector steps (shapes as :class:`TransitionChunk`) into one message;
-    ``ids``: the protocol identities of the epoch attempt (``learner``, ``sha``, ``attempt``,
-    ``node``)."""
+    """Pack ``T`` vector steps (shapes as :class:`TransitionChunk`) into one message, one
+    column group per field in :data:`~acpo_msgs_py.transition.FIELDS` order; ``ids``: the
+    protocol identities of the epoch attempt (``learner``, ``sha``, ``attempt``, ``node``)."""
+    arrays = (obs, next_obs, action, logp, reward, cost, terminated, truncated)
     t, n = np.shape(logp)
-    columns = [
-        np.asarray(obs, np.float32),
-        np.asarray(next_obs, np.float32),
-        np.asarray(action, np.float32),
-        np.asarray(logp, np.float32).reshape(t, n, 1),
-        np.asarray(reward, np.float32).reshape(t, n, 1),
-        np.asarray(cost, np.float32).reshape(t, n, -1),
-        np.asarray(terminated, np.float32).reshape(t, n, 1),
-        np.asarray(truncated, np.float32).reshape(t, n, 1),
-    ]
-    label = fields_label(
-        [(name, c.shape[-1]) for name, c in zip(_TRANSITION_FIELDS, columns, strict=True)]
-    )
+    columns = []
+    for name, array_ in zip(FIELDS, arrays, strict=True):
+        column = np.asarray(array_, np.float32)
+        if name in SCALARS:
+            column = column.reshape(t, n, 1)
+        elif name == "cost":
+            column = column.reshape(t, n, -1)
+        columns.append(column)
+    label = fields_label([(name, c.shape[-1]) for name, c in zip(FIELDS, columns, strict=True)])
     values = np.concatenate(columns, axis=-1)
     return _encode_array(
         Header("transitions", seq, policy, sim, step, **ids), ("step", "env", label), values
@@ -518,27 +499,18 @@ def decode_transitions(
     header, values, labels = _decode_array(
         msg, "transitions", ("step", "env", None), (None, num_envs, None)
     )
-    widths = (obs_dim, obs_dim, act_dim, 1, 1, num_costs, 1, 1)
-    parts = _split_fields(
-        "transitions", values, labels[2], 3, list(zip(_TRANSITION_FIELDS, widths, strict=True))
-    )
+    spec = TransitionSpec(obs_dim, act_dim, num_costs)
+    parts = _split_fields("transitions", values, labels[2], 3, spec.widths())
     if parts["obs"].shape[-1] != parts["next_obs"].shape[-1]:
         raise MessageError("transitions: fields 'obs' and 'next_obs' differ in width")
-    for name in _TRANSITION_FIELDS[:6]:
+    for name in VALUES:
         _require_finite("transitions", name, parts[name])
     if values.shape[0] == 0:
         raise MessageError("transitions: a chunk must hold at least one step")
-    return TransitionChunk(
-        header=header,
-        obs=parts["obs"],
-        next_obs=parts["next_obs"],
-        action=parts["action"],
-        logp=parts["logp"][..., 0],
-        reward=parts["reward"][..., 0],
-        cost=parts["cost"],
-        terminated=_flags("transitions", "terminated", parts["terminated"][..., 0]),
-        truncated=_flags("transitions", "truncated", parts["truncated"][..., 0]),
-    )
+    for name in FLAGS:
+        parts[name] = _flags("transitions", name, parts[name])
+    fields = {name: parts[name][..., 0] if name in SCALARS else parts[name] for name in FIELDS}
+    return TransitionChunk(header=header, **fields)
 
 
 # ------------------------------------------------------------------ inspection

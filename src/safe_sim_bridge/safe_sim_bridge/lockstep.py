@@ -29,12 +29,13 @@ from __future__ import annotations
 import secrets
 import zlib
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from acpo_msgs_py.transition import FIELDS
 from safe_sim_bridge.vector import VectorEnv
 
 
@@ -253,26 +254,26 @@ class Observation(NamedTuple):
         return {"learner": self.learner, "sha": self.sha, "attempt": self.attempt}
 
 
-class Chunk(NamedTuple):
-    """Consecutive vector steps, shapes ``(T, N, ...)``; seq/step of the first one."""
+class Chunk(
+    NamedTuple(
+        "_Chunk",
+        [
+            *((name, np.ndarray) for name in FIELDS),
+            *((name, int) for name in ("seq", "policy", "step", "learner", "sha", "attempt")),
+        ],
+    )
+):
+    """Consecutive vector steps: the fields of :mod:`acpo_msgs_py.transition`, shapes
+    ``(T, N, ...)``, then seq/step of the first one and the epoch attempt's identities."""
 
-    obs: np.ndarray
-    next_obs: np.ndarray
-    action: np.ndarray
-    logp: np.ndarray
-    reward: np.ndarray
-    cost: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    seq: int
-    policy: int
-    step: int
-    learner: int
-    sha: int
-    attempt: int
+    __slots__ = ()
 
     def ids(self) -> dict[str, int]:
         return {"learner": self.learner, "sha": self.sha, "attempt": self.attempt}
+
+    def fields(self) -> dict[str, np.ndarray]:
+        """``{field: (T, N, ...)}`` in :data:`~acpo_msgs_py.transition.FIELDS` order."""
+        return {name: getattr(self, name) for name in FIELDS}
 
 
 class FinishedEpisode(NamedTuple):
@@ -430,18 +431,17 @@ class LockstepSim:
         self.counters["actions_applied"] += 1
         if not self._chunk:
             self._chunk_start = (self.seq, self.step_index)
-        self._chunk.append(
-            (
-                self.obs,
-                out.next_obs,
-                np.asarray(action, np.float32),
-                np.asarray(logp, np.float32),
-                out.reward,
-                out.cost,
-                out.terminated,
-                out.truncated,
-            )
-        )
+        step = {
+            "obs": self.obs,
+            "next_obs": out.next_obs,
+            "action": np.asarray(action, np.float32),
+            "logp": np.asarray(logp, np.float32),
+            "reward": out.reward,
+            "cost": out.cost,
+            "terminated": out.terminated,
+            "truncated": out.truncated,
+        }
+        self._chunk.append([step[name] for name in FIELDS])
         episodes = self._track_episodes(out.reward, out.cost, out.terminated | out.truncated)
         seq = self.seq
         self.step_index += 1
@@ -679,16 +679,14 @@ class EpochAssembly:
         self.ready = all(p.steps == self.steps_per_sim for p in self.parts)
         return outcome, lost
 
-    def steps_in_order(self, fields: tuple[str, ...]) -> Iterator[dict[str, np.ndarray]]:
-        """Every vector step of the complete epoch, sims side by side (sim j's envs are
-        columns j*N .. j*N+N-1), as ``{field: array}``."""
-        per_sim = [[(c, t) for c in part.chunks for t in range(c.steps)] for part in self.parts]
-        for row in zip(*per_sim, strict=True):
-            if len(row) == 1:
-                c, t = row[0]
-                yield {f: getattr(c, f)[t] for f in fields}
-            else:
-                yield {f: np.concatenate([getattr(c, f)[t] for c, t in row]) for f in fields}
+    def epoch_block(self) -> dict[str, np.ndarray]:
+        """The complete epoch as one block ``{field: (T, N, ...)}``, sims side by side (sim
+        j's envs are columns j*N .. j*N+N-1), for the learner's buffer in one call."""
+        block = {}
+        for name in FIELDS:
+            per_sim = [np.concatenate([getattr(c, name) for c in p.chunks]) for p in self.parts]
+            block[name] = per_sim[0] if len(per_sim) == 1 else np.concatenate(per_sim, axis=1)
+        return block
 
 
 # ------------------------------------------------------------------ the watchdog

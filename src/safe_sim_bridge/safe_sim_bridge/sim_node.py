@@ -417,14 +417,7 @@ class SimNode(LifecycleNode):
         if out.chunk is not None:
             c = out.chunk
             self._last_chunk = chunk_msg = codec.encode_transitions(
-                c.obs,
-                c.next_obs,
-                c.action,
-                c.logp,
-                c.reward,
-                c.cost,
-                c.terminated,
-                c.truncated,
+                **c.fields(),
                 seq=c.seq,
                 policy=c.policy,
                 sim=sim_id,

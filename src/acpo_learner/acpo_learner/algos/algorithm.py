@@ -8,6 +8,7 @@ algorithm: ``act(obs) -> (action, logp)``, ``record(transition)``, ``epoch_ready
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,11 @@ class Algorithm:
 
     def record(self, step: Transition) -> list[Episode]:
         return self.core.record(step)
+
+    def record_block(self, block: Mapping[str, np.ndarray]) -> list[Episode]:
+        """``T`` consecutive vector steps at once, ``{field: (T, N, ...)}`` (a learner node's
+        epoch of chunks); the same as ``T`` calls of :meth:`record`."""
+        return self.core.record_block(block)
 
     def update(self) -> dict[str, float]:
         """One epoch's update (the rollout must be complete), returns its statistics.

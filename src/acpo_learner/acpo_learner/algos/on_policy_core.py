@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from acpo_learner.core.networks import (
 from acpo_learner.core.normalizer import RunningNormalizer
 from acpo_learner.core.optim import Adam, clip_grad_norm_, flatten_parameters
 from acpo_learner.core.policy import Policy, sampling_seed
+from acpo_msgs_py.transition import TransitionSpec
 
 LOGGER = logging.getLogger("acpo_learner")
 
@@ -92,18 +93,8 @@ class OnPolicyCore:
             config.cost_gamma,
         )
         self.window = EpisodeWindow(config.jc_window, num_costs)
-        n, k = num_envs, num_costs
-        #: (field, shape) of every field ``record()`` validates.
-        self._transition_fields = (
-            ("obs", (n, obs_dim)),
-            ("next_obs", (n, obs_dim)),
-            ("action", (n, act_dim)),
-            ("logp", (n,)),
-            ("reward", (n,)),
-            ("cost", (n, k)),
-            ("terminated", (n,)),
-            ("truncated", (n,)),
-        )
+        #: The shapes ``record()`` and ``record_block()`` check (acpo_msgs_py.transition).
+        self.transition_spec = TransitionSpec(obs_dim, act_dim, num_costs)
         self.epoch_episodes: list[Episode] = []
         self._grad_backend: str | None = None
         self._compiled: dict[tuple[int, bool], CompiledStep] = {}
@@ -116,17 +107,21 @@ class OnPolicyCore:
     def record(self, step: Transition) -> list[Episode]:
         """Store one vector step (validated: shapes here, finiteness by the buffer), return
         the finished episodes. A rejected step raises ``ValueError`` and stores nothing."""
-        for name, shape in self._transition_fields:
-            value = getattr(step, name)
-            if getattr(value, "shape", None) != shape and np.shape(value) != shape:
-                raise ValueError(
-                    f"transition field {name!r} has shape {np.shape(value)}, not {shape}"
-                )
-        finished = self.buffer.add(step)
+        self.transition_spec.check_shapes(step, self.num_envs)
+        return self._filed(self.buffer.add(step), 1)
+
+    def record_block(self, block: Mapping[str, np.ndarray]) -> list[Episode]:
+        """Store ``T`` consecutive vector steps at once (``{field: (T, N, ...)}``): the same
+        buffer, episodes and counts as ``T`` calls of :meth:`record`. All or nothing."""
+        steps = len(block["obs"])
+        self.transition_spec.check_shapes(block, steps, self.num_envs)
+        return self._filed(self.buffer.add_block(block), steps)
+
+    def _filed(self, finished: list[Episode], steps: int) -> list[Episode]:
         for episode in finished:
             self.window.add(episode)
         self.epoch_episodes.extend(finished)
-        self.env_steps += self.num_envs
+        self.env_steps += steps * self.num_envs
         return finished
 
     @property

@@ -13,31 +13,33 @@ Either flag stops the advantage recursion at that step.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from acpo_msgs_py.transition import FIELDS, FLAGS, VALUES
 
 BOOL = np.dtype(bool)
 
 
 @dataclass(frozen=True)
 class Transition:
-    """One vector step of ``N`` environments (raw, un-normalized observations).
-
-    obs (N, obs_dim); action (N, act_dim), the unscaled Gaussian sample; logp (N,), the
-    behaviour policy's log-density of ``action``; reward (N,); cost (N, K); terminated,
-    truncated (N,) bool; next_obs (N, obs_dim), the observation after the step, which is the
-    true final observation where an episode ended.
+    """One vector step of ``N`` environments, the fields of ``acpo_msgs_py.transition`` in its
+    order: obs (N, obs_dim), raw; next_obs (N, obs_dim), the true final observation where an
+    episode ended; action (N, act_dim), the unscaled Gaussian sample; logp (N,), the behaviour
+    policy's log-density of ``action``; reward (N,); cost (N, K); terminated, truncated (N,)
+    bool.
     """
 
     obs: np.ndarray
+    next_obs: np.ndarray
     action: np.ndarray
     logp: np.ndarray
     reward: np.ndarray
     cost: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
-    next_obs: np.ndarray
 
     @classmethod
     def of_step(cls, obs: np.ndarray, action: np.ndarray, logp: np.ndarray, out) -> Transition:
@@ -45,7 +47,14 @@ class Transition:
         ``out`` is the vector env's step result (``reward``, ``cost``, ``terminated``,
         ``truncated``, ``next_obs``)."""
         return cls(
-            obs, action, logp, out.reward, out.cost, out.terminated, out.truncated, out.next_obs
+            obs=obs,
+            next_obs=out.next_obs,
+            action=action,
+            logp=logp,
+            reward=out.reward,
+            cost=out.cost,
+            terminated=out.terminated,
+            truncated=out.truncated,
         )
 
 
@@ -143,31 +152,41 @@ class RolloutBuffer:
         including a value beyond float32's range in a field stored as float32; the step is not
         stored (its row, beyond the pointer, is overwritten by the next step).
         """
+        return self.add_block({name: np.asarray(getattr(step, name))[None] for name in FIELDS})
+
+    def add_block(self, block: Mapping[str, np.ndarray]) -> list[Episode]:
+        """Store ``T`` consecutive vector steps at once (every field ``(T, N, ...)``, e.g. a
+        learner node's epoch of chunks); return the episodes that finished in them, in the
+        order :meth:`add` step by step would (by step, then env). All or nothing: a non-finite
+        value stores none of them (``ValueError``, as :meth:`add`)."""
         if self.full:
             raise RuntimeError("rollout buffer is full; call update() before adding more")
-        t = self.ptr
-        self.obs[t] = step.obs
-        self.next_obs[t] = step.next_obs
-        self.action[t] = step.action
-        self.logp[t] = step.logp
-        self.reward[t] = step.reward
-        self.cost[t] = step.cost
-        if not (np.isfinite(self.rows[t]).all() and np.isfinite(self.signals[t]).all()):
-            for name in ("obs", "next_obs", "action", "logp", "reward", "cost"):
-                if not np.isfinite(getattr(self, name)[t]).all():
+        t0 = self.ptr
+        steps = len(block["obs"])
+        if t0 + steps > self.steps:
+            raise RuntimeError(
+                f"rollout buffer holds {self.steps - t0} more steps, not {steps}; call update()"
+            )
+        rows = slice(t0, t0 + steps)
+        for name in VALUES:
+            getattr(self, name)[rows] = block[name]
+        if not (np.isfinite(self.rows[rows]).all() and np.isfinite(self.signals[rows]).all()):
+            for name in VALUES:
+                if not np.isfinite(getattr(self, name)[rows]).all():
                     raise ValueError(f"transition field {name!r} has non-finite values")
-        for name in ("terminated", "truncated"):
-            flags = getattr(step, name)
+        for name in FLAGS:
+            flags = block[name]
             if getattr(flags, "dtype", None) != BOOL and not np.isfinite(flags).all():
                 raise ValueError(f"transition field {name!r} has non-finite values")
-        self.terminated[t] = step.terminated
-        self.truncated[t] = step.truncated
-        self.ptr += 1
-        done = self.terminated[t] | self.truncated[t]
+        self.terminated[rows] = block["terminated"]
+        self.truncated[rows] = block["truncated"]
+        self.ptr += steps
+        done = self.terminated[rows] | self.truncated[rows]
         if not done.any():
             return []
         finished = []
-        for i in np.flatnonzero(done):
+        for dt, i in np.argwhere(done):  # by step, then env
+            t = t0 + int(dt)
             start = int(self._ep_start[i])
             reward = self.reward[start : t + 1, i]
             cost = self.cost[start : t + 1, i]

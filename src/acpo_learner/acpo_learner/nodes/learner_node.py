@@ -30,7 +30,6 @@ A lifecycle node around the offline runner's :class:`~acpo_learner.runner.Traini
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
 import time
@@ -43,7 +42,6 @@ from rclpy.task import Future
 
 from acpo_learner.algos import get_algorithm
 from acpo_learner.config import option
-from acpo_learner.core.buffer import Transition
 from acpo_learner.runner import (
     RunConfig,
     TrainingSession,
@@ -66,8 +64,6 @@ from safe_sim_bridge.lockstep import (
     publisher_report,
     status_period_option,
 )
-
-TRANSITION_FIELDS = tuple(f.name for f in dataclasses.fields(Transition))
 
 #: RunConfig fields that belong to the sim or the CLI, not to the learner.
 NOT_LEARNER = ("progress", "clip_actions")
@@ -331,8 +327,7 @@ class LearnerNode(LifecycleNode):
         rollout_time = time.perf_counter() - self._epoch_start
         self.get_logger().info(f"epoch {session.algo.epoch}: rollout complete, updating")
         # Complete parts are never changed again (every chunk of this version is stale now).
-        for step in self.assembly.steps_in_order(TRANSITION_FIELDS):
-            session.algo.record(Transition(**step))
+        session.algo.record_block(self.assembly.epoch_block())  # the chunks as one block
         record = session.update()
         elapsed = time.perf_counter() - self._epoch_start
         record.update(epoch_timing(session.algo.config.steps_per_epoch, rollout_time, elapsed))
