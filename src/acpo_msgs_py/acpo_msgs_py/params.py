@@ -25,6 +25,8 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.parameter import Parameter
 
 T = TypeVar("T")
 
@@ -93,7 +95,13 @@ def declare(node: Any, cls: type, read_only: bool = True, exclude: tuple[str, ..
     for f in dataclasses.fields(cls):
         if f.name in exclude or node.has_parameter(f.name):
             continue
-        node.declare_parameter(f.name, _ros_value(_default(f)), _descriptor(cls, f, read_only))
+        descriptor = _descriptor(cls, f, read_only)
+        default = _ros_value(_default(f))
+        if default == []:
+            # rclpy types an empty list as a byte array: declare the array type itself
+            # (no default; read() then takes the dataclass's, the empty tuple).
+            default = Parameter.Type(descriptor.type)
+        node.declare_parameter(f.name, default, descriptor)
 
 
 def read(node: Any, cls: type[T], **extra: Any) -> T:
@@ -104,7 +112,12 @@ def read(node: Any, cls: type[T], **extra: Any) -> T:
         if f.name in extra:
             values[f.name] = extra[f.name]
             continue
-        value = node.get_parameter(f.name).value
+        try:
+            value = node.get_parameter(f.name).value
+        except ParameterUninitializedException:  # an array declared without a default
+            value = _default(f)
+        if value is None:
+            value = _default(f)
         if typing.get_origin(hints[f.name]) is tuple:
             (item,) = typing.get_args(hints[f.name])[:1]
             value = tuple(item(v) for v in value)

@@ -21,6 +21,11 @@ No lock-step, no learner, no simulator; numpy and rclpy only (neither torch nor 
   newest observation is malformed; with the policy's task, algorithm and sha256 and counters;
 * at shutdown publishes the safe action once (for ``zeros``: a last zero command).
 
+Drivers that speak ``sensor_msgs/JointState`` (observations; ``observation_type``) or take
+``geometry_msgs/Twist`` or ``sensor_msgs/JointState`` commands (``action_type``) are served by
+:mod:`acpo_runtime.adapters`, with the same guard: a JointState that lacks a configured joint
+is malformed.
+
 Remap the topics to the robot's (``-r observation:=/robot/obs -r action:=/robot/cmd``).
 """
 
@@ -36,13 +41,17 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Twist
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from acpo_msgs_py import params
 from acpo_msgs_py.run import destroyed_on_error, run_node
+from acpo_runtime import adapters
+from acpo_runtime.adapters import ACTION_TYPES, JOINT_FIELDS, OBSERVATION_TYPES, Refusal
 from acpo_runtime.guard import SAFE_ACTIONS, DeployCore
 from acpo_runtime.policy import RuntimePolicy
 
@@ -114,6 +123,36 @@ class DeployConfig:
     status_period: float = option(
         1.0, "publish the status on /diagnostics every this many seconds", low=0.01, high=3600.0
     )
+    observation_type: str = option(
+        "float32_array",
+        "message type of the observation topic: float32_array (std_msgs/Float32MultiArray) "
+        "or joint_state (sensor_msgs/JointState, read by joint_names and observation_fields)",
+        choices=OBSERVATION_TYPES,
+    )
+    joint_names: tuple[str, ...] = option(
+        (), "joint_state observations: the joints read, in the policy's order"
+    )
+    observation_fields: tuple[str, ...] = option(
+        ("position", "velocity"),
+        "joint_state observations: the JointState arrays read, in order (each over joint_names)",
+    )
+    action_type: str = option(
+        "float32_array",
+        "message type of the action topic: float32_array, twist (geometry_msgs/Twist) or "
+        "joint_state (sensor_msgs/JointState)",
+        choices=ACTION_TYPES,
+    )
+    twist_fields: tuple[str, ...] = option(
+        ("linear.x", "angular.z"), "twist actions: the Twist components the action fills, in order"
+    )
+    action_joint_names: tuple[str, ...] = option(
+        (), "joint_state actions: the joints commanded, in order (empty: joint_names)"
+    )
+    action_field: str = option(
+        "effort",
+        "joint_state actions: the JointState array that holds the action",
+        choices=JOINT_FIELDS,
+    )
 
     def __post_init__(self) -> None:
         if not self.policy_file:
@@ -140,16 +179,27 @@ class DeployNode(Node):
             self.config = params.read(self, DeployConfig)
             self.policy = RuntimePolicy.load(self.config.policy_file)
             self.core = DeployCore(self.policy, self.config.deadline_s, self.config.safe_action)
-            self.action_pub = self.create_publisher(Float32MultiArray, "action", ACTION_QOS)
-            self.status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", STATUS_QOS)
-            self.obs_sub = self.create_subscription(
-                Float32MultiArray, "observation", self._on_observation, OBSERVATION_QOS
+            self._check_adapters()
+            cfg = self.config
+            action_class = {"twist": Twist, "joint_state": JointState}.get(
+                cfg.action_type, Float32MultiArray
             )
-            self._action = Float32MultiArray()
+            self.action_pub = self.create_publisher(action_class, "action", ACTION_QOS)
+            self.status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", STATUS_QOS)
+            if cfg.observation_type == "joint_state":
+                self.obs_sub = self.create_subscription(
+                    JointState, "observation", self._on_joint_state, OBSERVATION_QOS
+                )
+            else:
+                self.obs_sub = self.create_subscription(
+                    Float32MultiArray, "observation", self._on_observation, OBSERVATION_QOS
+                )
+            self._action = action_class()
             act_dim = self.policy.act_dim
-            self._action.layout.dim = [
-                MultiArrayDimension(label="action", size=act_dim, stride=act_dim)
-            ]
+            if cfg.action_type == "float32_array":
+                self._action.layout.dim = [
+                    MultiArrayDimension(label="action", size=act_dim, stride=act_dim)
+                ]
             self._level = ""
             self._policy_values = {f"policy/{k}": v for k, v in self.policy.describe().items()}
             self._policy_values["rate_hz"] = f"{self.config.rate_hz:g}"
@@ -162,10 +212,37 @@ class DeployNode(Node):
                 f"safe action {self.config.safe_action}"
             )
 
+    def _check_adapters(self) -> None:
+        """The message adapters' settings against the policy's dimensions (ValueError)."""
+        cfg, policy = self.config, self.policy
+        if cfg.observation_type == "joint_state":
+            adapters.check_joint_observation(
+                cfg.joint_names, cfg.observation_fields, policy.obs_dim
+            )
+        if cfg.action_type == "twist":
+            adapters.check_twist_action(cfg.twist_fields, policy.act_dim)
+        elif cfg.action_type == "joint_state":
+            adapters.check_joint_action(self._action_joints, cfg.action_field, policy.act_dim)
+
+    @property
+    def _action_joints(self) -> tuple[str, ...]:
+        return self.config.action_joint_names or self.config.joint_names
+
     # ------------------------------------------------------------------ callbacks
     def _on_observation(self, msg: Float32MultiArray) -> None:
         sizes = [d.size for d in msg.layout.dim]
         reason = self.core.offer(msg.data, time.monotonic(), sizes, msg.layout.data_offset)
+        self._report(reason)
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        cfg = self.config
+        obs = adapters.joint_observation(msg, cfg.joint_names, cfg.observation_fields)
+        if isinstance(obs, Refusal):
+            self._report(self.core.refuse(*obs))
+        else:
+            self._report(self.core.offer(obs, time.monotonic()))
+
+    def _report(self, reason: str) -> None:
         if reason:
             self.get_logger().error(
                 f"observation rejected ({reason}); publishing the safe action",
@@ -179,10 +256,18 @@ class DeployNode(Node):
             self._publish_status()
 
     def _publish_action(self, action: np.ndarray) -> None:
-        data = array.array("f")
-        data.frombytes(np.ascontiguousarray(action, np.float32).tobytes())
-        self._action.data = data
-        self.action_pub.publish(self._action)
+        cfg, msg = self.config, self._action
+        if cfg.action_type == "twist":
+            adapters.fill_twist(msg, action, cfg.twist_fields)
+        elif cfg.action_type == "joint_state":
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.name = list(self._action_joints)
+            setattr(msg, cfg.action_field, [float(v) for v in action])
+        else:
+            data = array.array("f")
+            data.frombytes(np.ascontiguousarray(action, np.float32).tobytes())
+            msg.data = data
+        self.action_pub.publish(msg)
 
     def _publish_status(self) -> None:
         status = self.core.status(time.monotonic())

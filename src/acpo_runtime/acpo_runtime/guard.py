@@ -36,6 +36,7 @@ COUNTERS = (
     "obs_wrong_length",
     "obs_bad_layout",
     "obs_non_finite",
+    "obs_missing_joint",
     "ticks",
     "actions_policy",
     "actions_safe",
@@ -103,13 +104,22 @@ class DeployCore:
             bad = int(np.count_nonzero(~np.isfinite(obs)))
             reason, detail = "non_finite", f"{bad} of {dim} values are NaN or infinite"
         if reason:
-            self.counters[f"obs_{reason}"] += 1
-            self.obs, self.rejected = None, f"{reason}: {detail}"
-            self.last_rejection = self.rejected
-            return self.rejected
+            return self._refused(reason, detail)
         self.counters["obs_accepted"] += 1
         self.obs, self.obs_time, self.rejected = obs, now, ""
         return ""
+
+    def refuse(self, reason: str, detail: str) -> str:
+        """An observation an adapter could not read (``reason``: ``missing_joint`` or
+        ``wrong_length``): counted and handled as any malformed one. Returns the rejection."""
+        self.counters["obs_received"] += 1
+        return self._refused(reason, detail)
+
+    def _refused(self, reason: str, detail: str) -> str:
+        self.counters[f"obs_{reason}"] += 1
+        self.obs, self.rejected = None, f"{reason}: {detail}"
+        self.last_rejection = self.rejected
+        return self.rejected
 
     # ------------------------------------------------------------------ ticks
     def tick(self, now: float) -> Decision:
