@@ -121,8 +121,10 @@ def test_joint_state_in_twist_out(context: Context, exported: Path) -> None:
         mark = len(got)
         spin_until(
             executor,
-            lambda: node.core.counters["obs_missing_joint"] >= 1
-            and any(t.linear.x == 0.0 and t.angular.z == 0.0 for t in got[mark:]),
+            lambda: (
+                node.core.counters["obs_missing_joint"] >= 1
+                and any(t.linear.x == 0.0 and t.angular.z == 0.0 for t in got[mark:])
+            ),
             "a JointState without 'hip' to be refused and answered with zeros",
             every=lambda: pub.publish(joint_state(["knee"], [1.0], [1.0])),
         )
