@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from acpo_msgs_py.transition import FIELDS
+from safe_sim_bridge.episodes import EpisodeTotals, RunningEpisodes
 from safe_sim_bridge.lockstep import (
     Announcement,
     EpochAssembly,
@@ -218,3 +219,27 @@ def test_the_watchdog_reports_once_per_timeout(timeout):
     assert reports == ([] if not timeout else [2.0, 4.0, 6.0])
     w.progress(7.0)
     assert not w.overdue(8.0) and w.waited(8.0) == 1.0
+
+
+def test_running_episode_totals_end_with_their_episode_and_start_again():
+    """safe_sim_bridge.episodes: totals per env, reported on the step that ends the episode,
+    by env index, and zeroed for the next one (the sim's and acpo-eval's episode sums)."""
+    running = RunningEpisodes(2, 2)
+    steps = [
+        ([1.0, 10.0], [[1, 0], [0, 0]], [False, False]),
+        ([2.0, 20.0], [[0, 1], [1, 0]], [True, False]),
+        ([3.0, 30.0], [[1, 1], [0, 1]], [False, True]),
+        ([4.0, 40.0], [[0, 0], [1, 1]], [True, True]),
+    ]
+    got = [running.step(np.array(r), np.array(c, float), np.array(d)) for r, c, d in steps]
+    assert got == [
+        [],
+        [EpisodeTotals(0, 3.0, (1.0, 1.0), 2)],
+        [EpisodeTotals(1, 60.0, (1.0, 1.0), 3)],
+        [EpisodeTotals(0, 7.0, (1.0, 1.0), 2), EpisodeTotals(1, 40.0, (1.0, 1.0), 1)],
+    ]
+    running.step(np.array([5.0, 5.0]), np.zeros((2, 2)), np.array([False, False]))
+    running.reset()
+    assert running.step(np.ones(2), np.zeros((2, 2)), np.array([True, False])) == [
+        EpisodeTotals(0, 1.0, (0.0, 0.0), 1)
+    ]

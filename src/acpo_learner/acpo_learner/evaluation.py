@@ -16,6 +16,7 @@ import numpy as np
 import safe_sim_bridge  # noqa: F401  (registers the tasks)
 from acpo_learner.config import ConfigError
 from acpo_learner.core.policy import Policy
+from safe_sim_bridge.episodes import RunningEpisodes
 from safe_sim_bridge.vector import scale_action
 
 EVAL_SEED_BASE = 10_000  # evaluation seeds are disjoint from training seeds 0…9999
@@ -76,23 +77,28 @@ def evaluate(
     returns = np.zeros((seeds, episodes))
     costs = np.zeros((seeds, episodes, k))
     lengths = np.zeros((seeds, episodes), np.int64)
+    running = RunningEpisodes(1, k)
     try:
         for s in range(seeds):
             obs, _ = env.reset(seed=EVAL_SEED_BASE + s)
             for e in range(episodes):
                 if e:
                     obs, _ = env.reset()
-                done = False
-                while not done:
+                finished: list = []
+                while not finished:
                     action, _ = policy.act(obs[None].astype(np.float32), deterministic=True)
                     scaled = scale_action(action[0], low, high, clip_actions)
                     obs, reward, terminated, truncated, info = env.step(scaled)
-                    returns[s, e] += reward
-                    costs[s, e] += info["cost"]
-                    lengths[s, e] += 1
-                    done = terminated or truncated
+                    done = np.array([terminated or truncated])
+                    finished = running.step(np.array([reward]), info["cost"][None], done)
                     if frame_callback is not None:
                         frame_callback(env.render())
+                (episode,) = finished
+                returns[s, e], costs[s, e], lengths[s, e] = (
+                    episode.ret,
+                    episode.cost,
+                    episode.length,
+                )
     finally:
         env.close()
     return EvalResult(returns, costs, lengths)

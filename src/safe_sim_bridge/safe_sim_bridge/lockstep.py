@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from acpo_msgs_py.transition import FIELDS
+from safe_sim_bridge.episodes import RunningEpisodes
 from safe_sim_bridge.vector import VectorEnv
 
 
@@ -322,9 +323,7 @@ class LockstepSim:
         self.obs_crc = 0
         self._chunk: list[tuple] = []
         self._chunk_start = (0, 0)
-        n, k = config.num_envs, self.env.num_costs
-        self._ep_ret, self._ep_len = np.zeros(n), np.zeros(n, np.int64)
-        self._ep_cost = np.zeros((n, k))
+        self._episodes = RunningEpisodes(config.num_envs, self.env.num_costs)
         self.counters = {
             "actions_applied": 0,
             "actions_stale": 0,
@@ -371,7 +370,7 @@ class LockstepSim:
     def _restart(self) -> Observation:
         self.attempt = new_incarnation()
         self.obs = self.env.reset_epoch(self.version)
-        self._ep_ret[:], self._ep_len[:], self._ep_cost[:] = 0.0, 0, 0.0
+        self._episodes.reset()
         self.step_index = 0
         self._chunk = []
         return self._issue()
@@ -442,7 +441,11 @@ class LockstepSim:
             "truncated": out.truncated,
         }
         self._chunk.append([step[name] for name in FIELDS])
-        episodes = self._track_episodes(out.reward, out.cost, out.terminated | out.truncated)
+        version = int(self.version)
+        episodes = [
+            FinishedEpisode(e.env, version, e.ret, e.length, e.cost)
+            for e in self._episodes.step(out.reward, out.cost, out.terminated | out.truncated)
+        ]
         seq = self.seq
         self.step_index += 1
         self.obs = out.obs
@@ -458,25 +461,6 @@ class LockstepSim:
         seq, step = self._chunk_start
         v = int(self.version)
         return Chunk(*columns, seq, v, step, self.learner, self.sha, self.attempt)
-
-    def _track_episodes(
-        self, reward: np.ndarray, cost: np.ndarray, done: np.ndarray
-    ) -> list[FinishedEpisode]:
-        self._ep_ret += reward
-        self._ep_cost += cost
-        self._ep_len += 1
-        finished = [
-            FinishedEpisode(
-                int(i),
-                int(self.version),
-                float(self._ep_ret[i]),
-                int(self._ep_len[i]),
-                tuple(float(c) for c in self._ep_cost[i]),
-            )
-            for i in np.flatnonzero(done)
-        ]
-        self._ep_ret[done], self._ep_len[done], self._ep_cost[done] = 0.0, 0, 0.0
-        return finished
 
     def close(self) -> None:
         self.env.close()
