@@ -25,6 +25,7 @@ truncated      ``(..., N)`` bool          the time limit ended it (bootstrap fro
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,12 +66,17 @@ class TransitionSpec:
         """The shape of ``name`` for the leading axes ``lead`` (``(N,)``, or ``(T, N)``)."""
         return tuple(lead) if name in SCALARS else (*lead, self.width(name))
 
+    @functools.lru_cache(maxsize=8)  # noqa: B019  (a few specs live as long as the program)
+    def shapes(self, *lead: int) -> tuple[tuple[str, tuple[int | None, ...]], ...]:
+        """``(field, shape)`` for every field, in :data:`FIELDS` order."""
+        return tuple((name, self.shape(name, *lead)) for name in FIELDS)
+
     def check_shapes(self, fields: Any, *lead: int) -> None:
         """Raise ``ValueError`` naming the first field of ``fields`` (attributes or a mapping)
         whose shape is not :meth:`shape` ``(name, *lead)``."""
         get = fields.__getitem__ if isinstance(fields, dict) else fields.__getattribute__
-        for name in FIELDS:
-            value, want = get(name), self.shape(name, *lead)
+        for name, want in self.shapes(*lead):
+            value = get(name)
             if getattr(value, "shape", None) != want and np.shape(value) != want:
                 raise ValueError(
                     f"transition field {name!r} has shape {np.shape(value)}, not {want}"

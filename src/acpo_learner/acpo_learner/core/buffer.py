@@ -13,12 +13,12 @@ Either flag stops the advantage recursion at that step.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from acpo_msgs_py.transition import FIELDS, FLAGS, VALUES
+from acpo_msgs_py.transition import FLAGS, VALUES
 
 BOOL = np.dtype(bool)
 
@@ -152,7 +152,12 @@ class RolloutBuffer:
         including a value beyond float32's range in a field stored as float32; the step is not
         stored (its row, beyond the pointer, is overwritten by the next step).
         """
-        return self.add_block({name: np.asarray(getattr(step, name))[None] for name in FIELDS})
+        if self.full:
+            raise RuntimeError("rollout buffer is full; call update() before adding more")
+        t = self.ptr
+        self._store(t, step.__getattribute__)
+        self.ptr += 1
+        return self._finished(t, t + 1)
 
     def add_block(self, block: Mapping[str, np.ndarray]) -> list[Episode]:
         """Store ``T`` consecutive vector steps at once (every field ``(T, N, ...)``, e.g. a
@@ -161,31 +166,38 @@ class RolloutBuffer:
         value stores none of them (``ValueError``, as :meth:`add`)."""
         if self.full:
             raise RuntimeError("rollout buffer is full; call update() before adding more")
-        t0 = self.ptr
-        steps = len(block["obs"])
+        t0, steps = self.ptr, len(block["obs"])
         if t0 + steps > self.steps:
             raise RuntimeError(
                 f"rollout buffer holds {self.steps - t0} more steps, not {steps}; call update()"
             )
-        rows = slice(t0, t0 + steps)
+        self._store(slice(t0, t0 + steps), block.__getitem__)
+        self.ptr += steps
+        return self._finished(t0, t0 + steps)
+
+    def _store(self, rows: int | slice, get: Callable[[str], np.ndarray]) -> None:
+        """Write the fields ``get(name)`` at ``rows`` (one index, or a slice for a block) and
+        check them; on ``ValueError`` nothing counts as stored (the pointer is not moved)."""
         for name in VALUES:
-            getattr(self, name)[rows] = block[name]
+            getattr(self, name)[rows] = get(name)
         if not (np.isfinite(self.rows[rows]).all() and np.isfinite(self.signals[rows]).all()):
             for name in VALUES:
                 if not np.isfinite(getattr(self, name)[rows]).all():
                     raise ValueError(f"transition field {name!r} has non-finite values")
         for name in FLAGS:
-            flags = block[name]
+            flags = get(name)
             if getattr(flags, "dtype", None) != BOOL and not np.isfinite(flags).all():
                 raise ValueError(f"transition field {name!r} has non-finite values")
-        self.terminated[rows] = block["terminated"]
-        self.truncated[rows] = block["truncated"]
-        self.ptr += steps
-        done = self.terminated[rows] | self.truncated[rows]
+        self.terminated[rows] = get("terminated")
+        self.truncated[rows] = get("truncated")
+
+    def _finished(self, t0: int, t1: int) -> list[Episode]:
+        """The episodes that ended in rows ``t0 .. t1 - 1``, by step, then env."""
+        done = self.terminated[t0:t1] | self.truncated[t0:t1]
         if not done.any():
             return []
         finished = []
-        for dt, i in np.argwhere(done):  # by step, then env
+        for dt, i in np.argwhere(done):
             t = t0 + int(dt)
             start = int(self._ep_start[i])
             reward = self.reward[start : t + 1, i]
