@@ -72,6 +72,24 @@ def pack_float32_array(dims: Sequence[Dim | tuple[str, int, int]], data: np.ndar
     return b"".join(parts)
 
 
+def first_label(buf: bytes | bytearray | memoryview) -> str:
+    """The label of ``layout.dim[0]`` of a serialized ``Float32MultiArray``, read without
+    parsing the rest; '' if there is none or it cannot be read."""
+    buf = buf if isinstance(buf, bytes) else bytes(buf)
+    u32 = {b"\x00\x01": _U32, b"\x00\x00": _U32_BE}.get(buf[:2])
+    if len(buf) < _HEADER + 8 or u32 is None:
+        return ""
+    (count,) = u32.unpack_from(buf, _HEADER)
+    (length,) = u32.unpack_from(buf, _HEADER + 4)
+    start = _HEADER + 8
+    if not count or length < 1 or start + length > len(buf):
+        return ""
+    try:
+        return buf[start : start + length - 1].decode()
+    except UnicodeDecodeError:
+        return ""
+
+
 def unpack_float32_array(buf: bytes | bytearray | memoryview, error: type[Exception]) -> RawArray:
     """Read a serialized ``Float32MultiArray``; raise ``error`` naming what is wrong."""
     if not isinstance(buf, bytes):

@@ -188,14 +188,11 @@ def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> H
 def header_kind(msg: Any) -> str:
     """The ``kind=`` of an array message's label header (a message or its serialized bytes),
     unchecked ('' if there is none); the matching ``decode_*`` checks everything."""
-    if isinstance(msg, _RAW):
-        try:
-            dims = cdr.unpack_float32_array(msg, MessageError).dims
-        except MessageError:
-            return ""
+    if isinstance(msg, _RAW):  # only the first label: the decoder parses the rest once
+        label = cdr.first_label(msg)
     else:
         dims = getattr(getattr(msg, "layout", None), "dim", None)
-    label = dims[0].label if dims else ""
+        label = dims[0].label if dims else ""
     if not isinstance(label, str) or not label.startswith(f"{SCHEMA} kind="):
         return ""
     return label[len(SCHEMA) + 6 :].partition(" ")[0]

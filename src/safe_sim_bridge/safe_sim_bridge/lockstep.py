@@ -430,17 +430,18 @@ class LockstepSim:
         self.counters["actions_applied"] += 1
         if not self._chunk:
             self._chunk_start = (self.seq, self.step_index)
-        step = {
-            "obs": self.obs,
-            "next_obs": out.next_obs,
-            "action": np.asarray(action, np.float32),
-            "logp": np.asarray(logp, np.float32),
-            "reward": out.reward,
-            "cost": out.cost,
-            "terminated": out.terminated,
-            "truncated": out.truncated,
-        }
-        self._chunk.append([step[name] for name in FIELDS])
+        self._chunk.append(  # in acpo_msgs_py.transition.FIELDS order (a test checks Chunk's)
+            (
+                self.obs,
+                out.next_obs,
+                np.asarray(action, np.float32),
+                np.asarray(logp, np.float32),
+                out.reward,
+                out.cost,
+                out.terminated,
+                out.truncated,
+            )
+        )
         version = int(self.version)
         episodes = [
             FinishedEpisode(e.env, version, e.ret, e.length, e.cost)
