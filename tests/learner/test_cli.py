@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from acpo_learner.cli import evaluate, plot, train
@@ -79,6 +80,15 @@ def test_train_eval_plot(tmp_path, capsys):
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["eval/episodes"] == 6.0
     assert summary["eval/length_mean"] == 50.0
+    assert "policy" not in summary  # the deterministic protocol
+
+    stochastic = tmp_path / "eval_stochastic.json"
+    assert (
+        evaluate.main([str(run_dir), "--episodes", "1", "--stochastic", "--json", str(stochastic)])
+        == 0
+    )
+    assert "stochastic policy" in capsys.readouterr().out
+    assert json.loads(stochastic.read_text())["policy"] == "stochastic"
 
     png = tmp_path / "curves.png"
     assert plot.main([str(run_dir), "--out", str(png)]) == 0
@@ -90,6 +100,30 @@ def test_bad_flag_values_are_clear_errors(tmp_path, capsys):
     assert "clip=-1.0 is below its minimum" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         train.main(["--algo", "nope"])
+
+
+def test_stochastic_evaluation_samples_repeatably():
+    """--stochastic samples the actions from each evaluation seed's own stream: two runs agree
+    to the bit, and they differ from the mean action's episodes."""
+    from acpo_learner.core.policy import Policy
+    from acpo_learner.evaluation import evaluate as run_protocol
+
+    policy = Policy(60, 2, (8,), obs_clip=5.0)
+
+    def returns(deterministic):
+        return run_protocol(
+            policy,
+            "SafetyPointGoal1-v0",
+            seeds=2,
+            episodes=1,
+            max_episode_steps=30,
+            deterministic=deterministic,
+        ).returns
+
+    sampled = returns(False)
+    assert np.array_equal(sampled, returns(False))
+    assert np.array_equal(returns(True), returns(True))
+    assert not np.array_equal(sampled, returns(True))
 
 
 def test_eval_records_rendered_frames(tmp_path):

@@ -3,6 +3,11 @@
 Deterministic policy (the Gaussian mean), frozen observation-normalizer statistics, ``seeds``
 evaluation seeds × ``episodes`` episodes each (10 × 10 = 100 by default); undiscounted episode
 return and cost, reported per seed and over all episodes (mean and std).
+
+``deterministic=False`` samples the actions instead, as in training (the action noise reseeded
+from each evaluation seed, so the numbers repeat): the gap between the two shows what the
+noise does to return and cost. A velocity task's mean action runs faster, and costs more, than
+the noisy policy it was trained as.
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ def evaluate(
     frame_callback: Callable[[np.ndarray], None] | None = None,
     render_mode: str | None = None,
     max_episode_steps: int | None = None,
+    deterministic: bool = True,
 ) -> EvalResult:
     """Run the protocol; ``frame_callback`` receives rendered frames (video recording).
 
@@ -81,12 +87,16 @@ def evaluate(
     try:
         for s in range(seeds):
             obs, _ = env.reset(seed=EVAL_SEED_BASE + s)
+            if not deterministic:
+                policy.reseed(EVAL_SEED_BASE + s)
             for e in range(episodes):
                 if e:
                     obs, _ = env.reset()
                 finished: list = []
                 while not finished:
-                    action, _ = policy.act(obs[None].astype(np.float32), deterministic=True)
+                    action, _ = policy.act(
+                        obs[None].astype(np.float32), deterministic=deterministic
+                    )
                     scaled = scale_action(action[0], low, high, clip_actions)
                     obs, reward, terminated, truncated, info = env.step(scaled)
                     done = np.array([terminated or truncated])

@@ -2,7 +2,8 @@
 
 CHECKPOINT is a checkpoint directory or a run directory (its newest intact checkpoint is used:
 a corrupted newer one is skipped with a warning). Prints a table per evaluation seed and the
-overall mean ± std; ``--json`` writes the numbers; ``--video out.gif|out.mp4`` records the
+overall mean ± std; ``--stochastic`` samples the actions as in training instead of taking the
+mean action; ``--json`` writes the numbers; ``--video out.gif|out.mp4`` records the
 episodes (tasks with ``render_mode="rgb_array"``). Bad input ends in one line on stderr, exit
 status 2 (usage) or 1 (no intact checkpoint, unreadable files).
 """
@@ -25,6 +26,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", help="task id (default: the one the policy was trained on)")
     parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per seed")
+    parser.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="sample the actions, as in training (default: the deterministic mean action)",
+    )
     parser.add_argument("--json", help="also write the summary to this JSON file")
     parser.add_argument("--video", help="record the episodes to this .gif or .mp4 file")
     parser.add_argument("--fps", type=int, default=30, help="video frame rate")
@@ -82,12 +88,14 @@ def _evaluate(args: argparse.Namespace, prog: str) -> int:
             frame_callback=writer.append_data if writer else None,
             render_mode="rgb_array" if writer else None,
             max_episode_steps=args.max_episode_steps or None,
+            deterministic=not args.stochastic,
         )
     finally:
         if writer is not None:
             writer.close()
     costs = result.costs.sum(-1)
-    print(f"{meta['algorithm']} on {task}, epoch {meta['epoch']}, deterministic policy")
+    mode = "stochastic" if args.stochastic else "deterministic"
+    print(f"{meta['algorithm']} on {task}, epoch {meta['epoch']}, {mode} policy")
     print(f"{'seed':>6} {'EpRet mean':>12} {'EpRet std':>10} {'EpCost mean':>12} {'EpLen':>7}")
     for s in range(args.seeds):
         print(
@@ -102,7 +110,10 @@ def _evaluate(args: argparse.Namespace, prog: str) -> int:
     )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"task": task, "algorithm": meta["algorithm"], **summary}, f, indent=2)
+            record = {"task": task, "algorithm": meta["algorithm"], **summary}
+            if args.stochastic:  # (a record without the key is the deterministic protocol)
+                record["policy"] = "stochastic"
+            json.dump(record, f, indent=2)
     return 0
 
 
