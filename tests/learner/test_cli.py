@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from acpo_learner.cli import evaluate, plot, train
+from acpo_learner.cli import evaluate, export, plot, train
 from acpo_learner.runner import read_metrics
 
 TOY_FLAGS = [
@@ -81,6 +81,19 @@ def test_train_eval_plot(tmp_path, capsys):
     assert summary["eval/episodes"] == 6.0
     assert summary["eval/length_mean"] == 50.0
     assert "policy" not in summary  # the deterministic protocol
+
+    # A policy file, and a results record (policy file beside run.json, no checkpoint),
+    # evaluate to the same numbers as the run directory.
+    record = tmp_path / "record"
+    record.mkdir()
+    assert export.main([str(run_dir), "--out", str(record / "policy.safetensors")]) == 0
+    (record / "run.json").write_text((run_dir / "run.json").read_text())
+    for source in (record, record / "policy.safetensors"):
+        out = tmp_path / "eval_record.json"
+        argv = [str(source), "--seeds", "2", "--episodes", "3", "--json", str(out)]
+        assert evaluate.main(argv) == 0
+        assert json.loads(out.read_text()) == summary
+    capsys.readouterr()
 
     stochastic = tmp_path / "eval_stochastic.json"
     assert (

@@ -133,6 +133,14 @@ def test_eval_errors(tmp_path, capsys):
     assert "observation/action sizes" in one_line(capsys, "acpo-eval")
     assert status(evaluate.main, [str(tmp_path)]) == 1  # a directory that holds no checkpoint
     one_line(capsys, "acpo-eval")
+    not_a_policy = tmp_path / "policy.safetensors"
+    not_a_policy.write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
+    assert status(evaluate.main, [str(not_a_policy)]) == 1
+    assert "not a policy file" in one_line(capsys, "acpo-eval")
+    not_a_policy.write_text("not safetensors")
+    assert status(evaluate.main, [str(not_a_policy)]) == 1
+    assert "not a safetensors file" in one_line(capsys, "acpo-eval")
+    not_a_policy.unlink()
     # the newest checkpoint corrupted: the previous one is evaluated
     newest = run_dir / "checkpoints" / "epoch_000002" / checkpoint.TENSORS_FILE
     newest.write_bytes(newest.read_bytes()[:-3])

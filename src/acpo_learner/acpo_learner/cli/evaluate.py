@@ -1,7 +1,9 @@
 """``acpo-eval CHECKPOINT``: the paper-style evaluation protocol (algorithms.md §1.8).
 
 CHECKPOINT is a checkpoint directory or a run directory (its newest intact checkpoint is used:
-a corrupted newer one is skipped with a warning). Prints a table per evaluation seed and the
+a corrupted newer one is skipped with a warning), a policy file (``acpo-export``'s), or a
+directory that holds one as ``policy.safetensors`` beside ``run.json`` (a record under
+``results/``, which keeps no checkpoint). Prints a table per evaluation seed and the
 overall mean ± std; ``--stochastic`` samples the actions as in training instead of taking the
 mean action; ``--json`` writes the numbers; ``--video out.gif|out.mp4`` records the
 episodes (tasks with ``render_mode="rgb_array"``). Bad input ends in one line on stderr, exit
@@ -22,7 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     prog = "acpo-eval"
     errors.show_warnings(prog)
     parser = errors.OneLineParser(prog=prog, description=__doc__.split("\n")[0])
-    parser.add_argument("checkpoint", help="checkpoint directory or run directory")
+    parser.add_argument(
+        "checkpoint", help="checkpoint or run directory, policy file, or results record"
+    )
     parser.add_argument("--task", help="task id (default: the one the policy was trained on)")
     parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per seed")
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ):
         if value < least:
             parser.error(f"{flag} must be at least {least}, got {value}")
-    if not Path(args.checkpoint).is_dir():
+    if not Path(args.checkpoint).exists():
         parser.error(f"{args.checkpoint}: no such checkpoint or run directory")
     try:
         return _evaluate(args, prog)
@@ -60,13 +64,56 @@ def main(argv: list[str] | None = None) -> int:
         return errors.report(prog, error, status)
 
 
-def _evaluate(args: argparse.Namespace, prog: str) -> int:
-    from acpo_learner.evaluation import evaluate
+#: The policy file of a ``bench/learning.py --results`` record.
+RECORD_POLICY = "policy.safetensors"
+
+
+def _load(source: Path, task: str | None):
+    """``(policy, task, clip_actions, algorithm, epoch)`` of a checkpoint or run directory, a
+    policy file or a results record."""
     from acpo_learner.runner import load_algorithm
 
-    algo, meta = load_algorithm(args.checkpoint)
-    task = args.task or meta["run"]["task"]
-    clip = bool(meta["run"].get("clip_actions", True))
+    if source.is_dir() and not (source / "checkpoints").is_dir():
+        if (source / RECORD_POLICY).is_file():
+            source = source / RECORD_POLICY
+    if source.is_dir():
+        algo, meta = load_algorithm(source)
+        run = meta["run"]
+        return (
+            algo.policy,
+            task or run["task"],
+            bool(run.get("clip_actions", True)),
+            meta["algorithm"],
+            meta["epoch"],
+        )
+    from acpo_learner.cli.export import PolicyFileInvalid, read_policy_file
+    from acpo_learner.core.policy import Policy
+
+    tensors, metadata = read_policy_file(source)
+    try:
+        policy, _ = Policy.from_message_parts(tensors, metadata)
+    except ValueError as err:
+        raise PolicyFileInvalid(f"{source}: not a policy file ({err})") from None
+    task = task or metadata.get("task")
+    if not task:
+        from acpo_learner.config import ConfigError
+
+        raise ConfigError(f"{source} names no task: give --task")
+    run_json = source.parent / "run.json"  # a record's, for the run's action clipping
+    clip = True
+    if run_json.is_file():
+        clip = bool(json.loads(run_json.read_text()).get("run", {}).get("clip_actions", True))
+    return policy, task, clip, metadata.get("algorithm", "policy"), metadata.get("epoch", "?")
+
+
+def _evaluate(args: argparse.Namespace, prog: str) -> int:
+    from acpo_learner.cli.export import PolicyFileInvalid
+    from acpo_learner.evaluation import evaluate
+
+    try:
+        policy, task, clip, algorithm, epoch = _load(Path(args.checkpoint), args.task)
+    except PolicyFileInvalid as error:
+        return errors.report(prog, error, errors.FAILURE)
     writer = None
     if args.video:
         import imageio.v2 as imageio
@@ -80,7 +127,7 @@ def _evaluate(args: argparse.Namespace, prog: str) -> int:
             return errors.report(prog, f"--video {args.video}: {error}", errors.USAGE)
     try:
         result = evaluate(
-            algo.policy,
+            policy,
             task,
             seeds=args.seeds,
             episodes=args.episodes,
@@ -95,7 +142,7 @@ def _evaluate(args: argparse.Namespace, prog: str) -> int:
             writer.close()
     costs = result.costs.sum(-1)
     mode = "stochastic" if args.stochastic else "deterministic"
-    print(f"{meta['algorithm']} on {task}, epoch {meta['epoch']}, {mode} policy")
+    print(f"{algorithm} on {task}, epoch {epoch}, {mode} policy")
     print(f"{'seed':>6} {'EpRet mean':>12} {'EpRet std':>10} {'EpCost mean':>12} {'EpLen':>7}")
     for s in range(args.seeds):
         print(
@@ -110,7 +157,7 @@ def _evaluate(args: argparse.Namespace, prog: str) -> int:
     )
     if args.json:
         with open(args.json, "w") as f:
-            record = {"task": task, "algorithm": meta["algorithm"], **summary}
+            record = {"task": task, "algorithm": algorithm, **summary}
             if args.stochastic:  # (a record without the key is the deterministic protocol)
                 record["policy"] = "stochastic"
             json.dump(record, f, indent=2)

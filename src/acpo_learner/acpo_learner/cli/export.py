@@ -117,11 +117,22 @@ def write_policy_file(
     return path
 
 
-def export(source: str | os.PathLike, out: str | os.PathLike, task: str | None = None) -> dict:
-    """Write the policy file of ``source`` (see the module doc) to ``out``; its metadata."""
+def read_policy_file(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The tensors and metadata of a safetensors file (no code is loaded from it); raises
+    :class:`PolicyFileInvalid` for a file that is not one."""
     from safetensors import SafetensorError, safe_open
     from safetensors.numpy import load_file
 
+    try:
+        with safe_open(str(path), "np") as f:
+            metadata = dict(f.metadata() or {})
+        return load_file(str(path)), metadata
+    except (SafetensorError, ValueError, OSError) as err:
+        raise PolicyFileInvalid(f"{path}: not a safetensors file ({err})") from None
+
+
+def export(source: str | os.PathLike, out: str | os.PathLike, task: str | None = None) -> dict:
+    """Write the policy file of ``source`` (see the module doc) to ``out``; its metadata."""
     from acpo_learner.runner import load_algorithm
 
     source = Path(source)
@@ -131,12 +142,7 @@ def export(source: str | os.PathLike, out: str | os.PathLike, task: str | None =
             raise ValueError(f"--task {task}: {source} was trained on {meta['run']['task']}")
         tensors, metadata = policy_parts(algo, meta)
     else:
-        try:
-            with safe_open(str(source), "np") as f:
-                old = dict(f.metadata() or {})
-            tensors = load_file(str(source))
-        except (SafetensorError, ValueError) as err:
-            raise PolicyFileInvalid(f"{source}: not a safetensors file ({err})") from None
+        tensors, old = read_policy_file(source)
         try:
             tensors, metadata = with_bounds(tensors, old, task)
         except PolicyFileInvalid as err:
