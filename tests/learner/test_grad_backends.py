@@ -175,3 +175,27 @@ def test_a_damaged_library_in_the_inductor_cache_is_compiled_again(tmp_path):
     second = compile_once()
     assert "backend compiled" in second.stdout, second.stderr[-2000:]
     assert "damaged library" in second.stderr
+
+
+_HAND_IMPORTS = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_grad_backends import _train
+for name in ("ppo_lag", "acpo", "cpo"):
+    _train(name, "hand", epochs=1)
+print("dynamo imported:", "torch._dynamo" in sys.modules)
+"""
+
+
+def test_the_hand_backend_never_imports_the_compiler():
+    """torch._dynamo (and sympy, inductor, ...) costs ~120 MB of resident memory; an update
+    without a compiled step must not import it (``torch.compiler.set_stance`` does)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = _HAND_IMPORTS.format(tests=str(Path(__file__).parent))
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
+    )
+    assert "dynamo imported: False" in done.stdout, done.stderr[-2000:]

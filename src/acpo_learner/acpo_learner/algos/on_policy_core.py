@@ -10,6 +10,7 @@ own pure actor loss, and :meth:`OnPolicyCore.finish_epoch`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from collections.abc import Callable, Mapping
@@ -236,8 +237,15 @@ class OnPolicyCore:
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             # After the first pass every minibatch shape of the epoch has been compiled:
             # dynamo then only tells its programs apart instead of checking every guard.
-            stance = compiled is not None and pass_index > 0
-            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=stance):
+            # (Without a compiled step there is no stance to set: set_stance imports dynamo,
+            # ~120 MB of resident memory that the hand backend never uses.)
+            if compiled is None:
+                stance = contextlib.nullcontext()
+            else:
+                stance = torch.compiler.set_stance(
+                    "default", skip_guard_eval_unsafe=pass_index > 0
+                )
+            with stance:
                 for mb in shuffled.minibatches(bs):
                     minibatches += 1
                     if compiled is not None:
