@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from acpo_learner.cli import evaluate, plot, train
+from acpo_learner.cli import evaluate, export, plot, train
 from acpo_learner.core import checkpoint
 from acpo_learner.runner import LOCK_FILE, read_metrics
 
@@ -137,6 +137,12 @@ def test_eval_errors(tmp_path, capsys):
     not_a_policy.write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
     assert status(evaluate.main, [str(not_a_policy)]) == 1
     assert "not a policy file" in one_line(capsys, "acpo-eval")
+    record = run_dir.parent / "record"
+    record.mkdir()
+    assert export.main([str(run_dir), "--out", str(record / "policy.safetensors")]) == 0
+    (record / "run.json").write_text("[1, 2]")
+    assert status(evaluate.main, [str(record)]) == 1
+    assert "not a run's run.json" in one_line(capsys, "acpo-eval")
     not_a_policy.write_text("not safetensors")
     assert status(evaluate.main, [str(not_a_policy)]) == 1
     assert "not a safetensors file" in one_line(capsys, "acpo-eval")

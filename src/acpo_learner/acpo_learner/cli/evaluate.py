@@ -102,7 +102,10 @@ def _load(source: Path, task: str | None):
     run_json = source.parent / "run.json"  # a record's, for the run's action clipping
     clip = True
     if run_json.is_file():
-        clip = bool(json.loads(run_json.read_text()).get("run", {}).get("clip_actions", True))
+        try:
+            clip = bool(json.loads(run_json.read_text())["run"].get("clip_actions", True))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            raise PolicyFileInvalid(f"{run_json}: not a run's run.json ({err!r})") from None
     return policy, task, clip, metadata.get("algorithm", "policy"), metadata.get("epoch", "?")
 
 
