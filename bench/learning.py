@@ -53,6 +53,7 @@ import numpy as np
 
 from acpo_learner import config as config_lib
 from acpo_learner.algos import ALGORITHMS, get_algorithm
+from acpo_learner.cli.evaluate import RECORD_POLICY
 from acpo_learner.runner import RunConfig
 
 #: RunConfig fields ``--set`` may change (the rest are set by this script's own flags).
@@ -591,7 +592,7 @@ def collect(plan: Plan, args) -> RunResult:
 #: What a finished run's record in ``--results`` holds (plain files, no checkpoints or
 #: TensorBoard): enough to redraw every curve and table and to act with the final policy.
 RECORD_FILES = ("metrics.jsonl", "run.json")
-POLICY_FILE = "policy.safetensors"
+POLICY_FILE = RECORD_POLICY  # the name acpo-eval looks for in a record
 
 
 def export_record(plan: Plan, args) -> Path | None:
