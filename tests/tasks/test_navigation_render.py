@@ -18,6 +18,7 @@ import gymnasium
 import pytest
 
 import safe_sim_bridge  # noqa: F401  (registers the tasks)
+from safe_sim_bridge.tasks.navigation import headless
 
 SIZE = 96
 #: Exit status of the child when the GL backend cannot be initialised.
@@ -74,3 +75,40 @@ def test_no_frame_without_render_mode() -> None:
     env.reset(seed=0)
     assert env.unwrapped.render() is None
     assert env.unwrapped._renderer is None
+
+
+_IMPORT_PROBE = """
+import json, os, sys
+import safe_sim_bridge
+print(json.dumps({"gl": os.environ.get("MUJOCO_GL"), "opengl": "OpenGL" in sys.modules,
+                  "mark": os.environ.get("SAFE_SIM_BRIDGE_LAZY_GL")}))
+"""
+
+
+def _probe(env: dict[str, str], code: str = _IMPORT_PROBE) -> dict:
+    child = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert child.returncode == 0, child.stderr[-2000:]
+    return json.loads(child.stdout.strip().splitlines()[-1])
+
+
+def _headless_env() -> dict[str, str]:
+    drop = ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM", headless.LAZY_MARK)
+    return {k: v for k, v in os.environ.items() if k not in drop}
+
+
+def test_headless_import_loads_no_gl_and_children_inherit_the_lazy_choice() -> None:
+    """Headless, ``import safe_sim_bridge`` leaves OpenGL unloaded (a training process never
+    pays for it) and sets ``MUJOCO_GL=osmesa`` for later renderers; a child process that
+    inherits that environment imports without GL too."""
+    first = _probe(_headless_env())
+    assert first == {"gl": "osmesa", "opengl": False, "mark": "osmesa"}
+    inherited = {**_headless_env(), "MUJOCO_GL": "osmesa", "SAFE_SIM_BRIDGE_LAZY_GL": "osmesa"}
+    assert _probe(inherited) == first
+
+
+def test_a_users_backend_is_left_alone() -> None:
+    """``MUJOCO_GL`` set by the user (no marker) is MuJoCo's to load at import, as always."""
+    chosen = _probe({**_headless_env(), "MUJOCO_GL": "osmesa"})
+    assert chosen == {"gl": "osmesa", "opengl": True, "mark": None}
