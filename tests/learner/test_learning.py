@@ -32,7 +32,9 @@ UNCONSTRAINED_OPTIMUM = toy.HORIZON * (1.0 + toy.SLOW_WEIGHT)
 
 OVERRIDES: dict[str, dict] = {
     # Proportional and integral gains x10 / x100 for violations of a few units; faster slack.
-    "acpo": {"rho": 0.1, "lambda_lr": 0.02, "xi_lr": 0.2},
+    # The default 40 % margin covers noisy epoch costs; this task's cost is nearly noiseless
+    # and its known answer sits at the limit, so the setpoint is 0.8 b (cost ~8, return ~29).
+    "acpo": {"rho": 0.1, "lambda_lr": 0.02, "xi_lr": 0.2, "cost_margin": 0.2},
     "ppo": {},
     # Adam moves lambda by about lambda_lr per epoch whatever the violation: lambda overshoots
     # and oscillates with a period of ~40 epochs here (lambda_lr 0.1 passed at 1 of seeds 0-5,

@@ -79,7 +79,7 @@
     sigma_schedule: constant
     xi_init: xi_star
     policy_slack: exact
-    cost_margin: 0.2
+    cost_margin: 0.4
     admm_update: per_epoch
     surrogate_scale: 1.0
     cost_clip: pessimistic_max

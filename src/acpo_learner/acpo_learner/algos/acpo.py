@@ -50,8 +50,10 @@ class ACPOConfig(OnPolicyConfig):
     Theorem 3's PI gains at CPPOPID's K_p = ρ = 0.1, K_i = ϱ = 0.01; the slack minimised with
     the policy (w = clip(λ + ρ L_c, 0, σ), never negative); the exact slack step (ϑ = 1,
     ξ₀ = ξ*); σ ≡ 20 (no warm-up, nothing tied to the run's length; above the multiplier
-    the constraint needs, as the exact penalty must be, paper Lemma 2); a 20 % margin below
-    the limit (the PI loop lags a rising cost by a few units). ``preset_config('acpo-code')`` and
+    the constraint needs, as the exact penalty must be, paper Lemma 2); a 40 % margin below
+    the limit (the PI loop lags a rising cost by a few units, a 5-epoch mean of a navigation
+    task's cost spreads by ±5–14, and the mean action costs more than the sampled one that
+    trained). ``preset_config('acpo-code')`` and
     ``preset_config('paper')`` give the published variants.
     """
 
@@ -83,7 +85,7 @@ class ACPOConfig(OnPolicyConfig):
         choices=("fixed", "exact"),
     )
     cost_margin: float = option(
-        0.2,
+        0.4,
         "safety margin as a fraction of the cost limit: the slack's lower bound is "
         "margin * b, so the constraint the controller holds is J_c <= (1 - margin) b",
         low=0.0,
