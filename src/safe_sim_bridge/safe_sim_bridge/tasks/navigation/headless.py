@@ -24,7 +24,6 @@ from :func:`check_render_backend`).
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 
@@ -32,8 +31,6 @@ import sys
 HEADLESS_BACKEND = "osmesa"
 #: Set to the backend this module chose, so that child processes recognise it as ours.
 LAZY_MARK = "SAFE_SIM_BRIDGE_LAZY_GL"
-#: Backends whose context :func:`check_render_backend` can open after a GL-free import.
-_LAZY_BACKENDS = ("osmesa", "egl")
 
 
 def _has_display() -> bool:
@@ -65,8 +62,8 @@ def check_render_backend() -> None:
 
     Raises a clear error instead of letting GLFW abort the process on a headless machine (with
     ``MUJOCO_GL`` unset or ``glfw`` and no display, MuJoCo has picked GLFW, which cannot work
-    here). After the GL-free import of :func:`select_headless_backend`, loads the context of
-    ``MUJOCO_GL`` (OSMesa or EGL) into MuJoCo's renderer module, once.
+    here). After the GL-free import of :func:`select_headless_backend`, loads the OSMesa
+    context into MuJoCo's renderer module, once.
     """
     backend = os.environ.get("MUJOCO_GL", "").lower()
     if backend in ("", "glfw") and not _has_display():
@@ -76,11 +73,12 @@ def check_render_backend() -> None:
         )
     from mujoco.rendering.classic import gl_context
 
-    if getattr(gl_context, "GLContext", None) is None and backend in _LAZY_BACKENDS:
+    if getattr(gl_context, "GLContext", None) is None and backend == HEADLESS_BACKEND:
+        from mujoco.osmesa import GLContext
+
         # mujoco.Renderer looks the class up here when it is created (mujoco 4.0).
-        context = importlib.import_module(f"mujoco.{backend}").GLContext
-        gl_context.GLContext = context
-        sys.modules["mujoco"].GLContext = context
+        gl_context.GLContext = GLContext
+        sys.modules["mujoco"].GLContext = GLContext
 
 
 select_headless_backend()
