@@ -76,9 +76,11 @@ def graph(tmp_path):
 
 
 def _mid_epoch(graph: Graph, epoch: int) -> None:
-    """Wait until the sim is well into ``epoch`` (a few chunks in)."""
+    """Wait until the sim is into ``epoch`` (a chunk or two in). An epoch here is 10 chunks
+    and takes ~0.4 s on a quiet machine (longer on a loaded one), so the wait stays well
+    below that: a 0.4 s wait let the epoch finish before the kill."""
     graph.wait_for_log("sim", f"epoch {epoch}, attempt", WAIT)
-    time.sleep(0.4)
+    time.sleep(0.1)
 
 
 def _finish_and_compare(graph: Graph, offline) -> list[dict]:
