@@ -235,3 +235,57 @@ def test_qos_events_are_still_reported(ctx, executor_class):
     busy.publish(Int32(data=1))  # a message always in flight: every turn has work
     spin_until(executor, lambda: len(events) > 0)
     executor.shutdown()
+
+
+@pytest.mark.parametrize("executor_class", EXECUTORS)
+def test_services_are_served_on_a_busy_node(ctx, executor_class):
+    """Services and clients are cold entities: the lean executor adds them to its wait set at
+    most every EVENT_PERIOD, not on every turn. A request still gets its answer while every
+    turn has a message to serve (the lock-step case)."""
+    node = make_node(ctx, "server")
+    node.declare_parameter("answer", 42)
+    busy = node.create_publisher(Int32, "busy", QOS)
+    node.create_subscription(Int32, "busy", lambda m: busy.publish(m), QOS)
+    client_node = make_node(ctx, "client", start_parameter_services=False)
+    cli = client_node.create_client(GetParameters, "/server/get_parameters")
+    executor = executor_class(context=ctx[0])
+    for n in (node, client_node):
+        executor.add_node(n)
+    matched(executor, busy)
+    spin_until(executor, lambda: cli.service_is_ready())
+    busy.publish(Int32(data=1))  # a message always in flight from here on
+    future = cli.call_async(GetParameters.Request(names=["answer"]))
+    spin_until(executor, future.done)
+    assert future.result().values[0].integer_value == 42
+    executor.shutdown()
+
+
+@pytest.mark.parametrize("executor_class", EXECUTORS)
+def test_a_long_spin_once_serves_a_request_that_comes_during_it(ctx, executor_class):
+    """A wait without the cold entities is cut short at their due time and waits again with
+    them: a request that arrives during a long ``spin_once`` is served in that call, and the
+    call does not return empty-handed meanwhile."""
+    node = make_node(ctx, "server")
+    node.declare_parameter("answer", 42)
+    client_node = make_node(ctx, "client", start_parameter_services=False)
+    cli = client_node.create_client(GetParameters, "/server/get_parameters")
+    executor = executor_class(context=ctx[0])
+    executor.add_node(node)  # the client's node is not spun: only the request can wake it
+    client_executor = SingleThreadedExecutor(context=ctx[0])
+    client_executor.add_node(client_node)
+    spin_until(client_executor, lambda: cli.service_is_ready())
+    asker = threading.Timer(0.3, lambda: cli.call_async(GetParameters.Request(names=["answer"])))
+    served: list[object] = []
+    for srv in node.services:
+        if srv.srv_name.endswith("/get_parameters"):
+            callback = srv.callback
+            srv.callback = lambda request, response, cb=callback: (
+                served.append(request) or cb(request, response)
+            )
+    executor.spin_once(timeout_sec=0)  # the plan is made before the request exists
+    asker.start()
+    executor.spin_once(timeout_sec=20.0)  # woken by the request (not timed out)
+    asker.join()
+    assert len(served) == 1
+    client_executor.shutdown()
+    executor.shutdown()

@@ -16,10 +16,15 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
   so the tuple is checked only after such a wake, while a task is in progress, or when the
   node list differs, not on every turn;
 * the timeout is the wait's own, not a timer;
-* QoS-event handlers (rclpy's ``EventHandler``: incompatible QoS or type, liveliness, ...)
-  join the wait set at most every :data:`EVENT_PERIOD` s, not on every turn: an event stays
-  ready in rcl until it is taken, so it is reported late by that much at most, and the
-  lock-step turn does not poll the graph's ~27 handlers twice per vector step;
+* the **cold** entities, services, clients and QoS-event handlers (rclpy's ``EventHandler``:
+  incompatible QoS or type, liveliness, ...), join the wait set at most every
+  :data:`EVENT_PERIOD` s, not on every turn; a wait without them is cut short at that
+  period's end, and the turn then waits again with them, so a request, a response or an
+  event (each stays ready in rcl until it is taken) is served late by that much at most. The
+  lock-step turn, twice per vector step, thus neither re-adds the graph's ~19 lifecycle and
+  parameter services nor polls its ~27 event handlers;
+* what became ready is looked up by handle in a table made with the plan, not found by
+  walking every entity after each wait;
 * a **subscription with a plain function** as its callback is taken and called directly, in
   its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler.
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
@@ -59,8 +64,10 @@ from rclpy.waitable import NumberOfEntities
 
 _KINDS = ("subscriptions", "timers", "clients", "services", "guards", "waitables")
 
-#: Seconds between two turns whose wait set includes the QoS-event handlers.
+#: Seconds between two turns whose wait set includes the cold entities (services, clients,
+#: QoS-event handlers): the most they are served late.
 EVENT_PERIOD = 0.1
+EVENT_PERIOD_NS = int(EVENT_PERIOD * 1e9)
 
 
 class _Plan:
@@ -80,7 +87,8 @@ class _Plan:
         # Subscriptions served directly: a plain-function callback (not a coroutine).
         self.direct: set[int] = set()
         self.polled: list[tuple[Any, Any]] = []  # the waitables in this turn's wait set
-        self.events_due = 0.0  # time.monotonic() of the next turn that polls QoS events
+        self.cold = False  # whether this turn's wait set holds the cold entities
+        self.cold_due = 0  # time.monotonic_ns() of the next turn that holds them
         count = NumberOfEntities()
         try:
             for node in nodes:
@@ -135,16 +143,31 @@ class _Plan:
                 inspect.iscoroutinefunction(sub.callback)
             ):
                 self.direct.add(id(sub))
+        # Ready handle -> (rclpy's serving order, kind, entity, node), per kind of handle:
+        # per node timers, subscriptions, guard conditions, clients, services.
+        position = {id(node): i for i, node in enumerate(nodes)}
+        self.lookup: dict[str, dict[int, tuple]] = {}
+        for rank, (kind, rcl_kind, entities) in enumerate(
+            (
+                ("timer", "timer", self.timers),
+                ("sub", "subscription", self.subs),
+                ("guard", "guard_condition", self.node_guards),
+                ("client", "client", self.clients),
+                ("service", "service", self.services),
+            )
+        ):
+            table = self.lookup[rcl_kind] = {}
+            for i, (entity, node) in enumerate(entities):
+                order = (position[id(node)], rank, i)
+                table[entity.handle.pointer] = (order, kind, entity, node)
 
-    def wait(self, timeout_nsec: int) -> None:
+    def wait(self, timeout_nsec: int) -> bool:
+        """Wait (``timeout_nsec`` < 0: without end); False if the wait was cut short at the
+        cold entities' due time (module docstring) and so must be waited again."""
         ws = self.wait_set
         ws.clear_entities()
         for sub, _ in self.subs:
             ws.add_subscription(sub.handle)
-        for cli, _ in self.clients:
-            ws.add_client(cli.handle)
-        for srv, _ in self.services:
-            ws.add_service(srv.handle)
         for tmr, _ in self.timers:
             ws.add_timer(tmr.handle)
         for gc, _ in self.node_guards:
@@ -153,15 +176,29 @@ class _Plan:
             ws.add_guard_condition(gc.handle)
         for gc in self.guards:
             ws.add_guard_condition(gc.handle)
-        now = time.monotonic()
-        if now >= self.events_due:
-            self.events_due = now + EVENT_PERIOD
-            self.polled = self.waitables
+        now = time.monotonic_ns()
+        complete = True
+        if now >= self.cold_due:
+            self.cold_due = now + EVENT_PERIOD_NS
+            self.cold, self.polled = True, self.waitables
+            for cli, _ in self.clients:
+                ws.add_client(cli.handle)
+            for srv, _ in self.services:
+                ws.add_service(srv.handle)
         else:
-            self.polled = self.not_events
+            self.cold, self.polled = False, self.not_events
+            left = self.cold_due - now
+            if timeout_nsec < 0 or timeout_nsec > left:
+                timeout_nsec, complete = left, False
         for waitable, _ in self.polled:
             waitable.add_to_wait_set(ws)
         ws.wait(timeout_nsec)
+        return complete
+
+    def ready(self, kind: str) -> list[tuple]:
+        """The lookup entries of the handles of ``kind`` the last wait found ready."""
+        table = self.lookup[kind]
+        return [table[p] for p in self.wait_set.get_ready_entities(kind) if p in table]
 
     def close(self) -> None:
         self.stack.close()
@@ -242,53 +279,57 @@ class LeanExecutor(SingleThreadedExecutor):
                 self._drop_plan()
                 plan = self._plan = _Plan(self, nodes, key)
             self._recheck = False
-        plan.wait(timeout_nsec)
-        if self._is_shutdown:
-            raise ShutdownException()
-        if not self._context.ok():
-            raise ExternalShutdownException()
+        deadline = time.monotonic_ns() + timeout_nsec if timeout_nsec >= 0 else None
+        while True:
+            complete = plan.wait(timeout_nsec)
+            if self._is_shutdown:
+                raise ShutdownException()
+            if not self._context.ok():
+                raise ExternalShutdownException()
+            self._queue_ready(plan)
+            if complete or self._ready or self._recheck:
+                return
+            # Cut short at the cold entities' due time with nothing ready: wait on (the
+            # next turn holds them), for what is left of the caller's timeout.
+            if deadline is not None:
+                timeout_nsec = deadline - time.monotonic_ns()
+                if timeout_nsec <= 0:
+                    return
+
+    def _queue_ready(self, plan: _Plan) -> None:
+        """Queue the handlers of what the plan's last wait found ready, in rclpy's order."""
         ws = plan.wait_set
-        subs_ready = set(ws.get_ready_entities("subscription"))
-        guards_ready = set(ws.get_ready_entities("guard_condition"))
+        guards_ready = ws.get_ready_entities("guard_condition")
         if self._guard is None or self._guard.handle.pointer in guards_ready:
             self._recheck = True  # woken: an entity or a node may have come or gone
-        timers_ready = set(ws.get_ready_entities("timer"))
-        clients_ready = set(ws.get_ready_entities("client"))
-        services_ready = set(ws.get_ready_entities("service"))
-        for gc, _ in plan.node_guards:
-            if gc.handle.pointer in guards_ready:
-                gc._executor_triggered = True
         ready = self._ready
         for waitable, node in plan.polled:
             if waitable.is_ready(ws) and waitable.callback_group.can_execute(waitable):
                 ready.append(
                     (self._make_handler(waitable, node, self._take_waitable), waitable, node)
                 )
-        by_node: dict[int, list] = {}
-        for tmr, node in plan.timers:
-            if tmr.handle.pointer in timers_ready and tmr.handle.is_timer_ready():
-                by_node.setdefault(id(node), []).append(("timer", tmr, node))
-        for sub, node in plan.subs:
-            if sub.handle.pointer in subs_ready:
-                by_node.setdefault(id(node), []).append(("sub", sub, node))
-        for gc, node in plan.node_guards:
-            if gc._executor_triggered:
-                by_node.setdefault(id(node), []).append(("guard", gc, node))
-        for cli, node in plan.clients:
-            if cli.handle.pointer in clients_ready:
-                by_node.setdefault(id(node), []).append(("client", cli, node))
-        for srv, node in plan.services:
-            if srv.handle.pointer in services_ready:
-                by_node.setdefault(id(node), []).append(("service", srv, node))
-        for node in nodes:
-            for kind, entity, owner in by_node.get(id(node), ()):
-                if not entity.callback_group.can_execute(entity):
-                    continue
-                if kind == "sub" and id(entity) in plan.direct:
-                    ready.append((_DirectTake(entity), entity, owner))
-                else:
-                    fn = self._takes[kind]
-                    ready.append((self._make_handler(entity, owner, fn), entity, owner))
+        entries = plan.ready("subscription")
+        entries += (e for e in plan.ready("timer") if e[2].handle.is_timer_ready())
+        if plan.node_guards:
+            node_guards = plan.lookup["guard_condition"]
+            for gc, _ in plan.node_guards:
+                if gc.handle.pointer in guards_ready:
+                    gc._executor_triggered = True
+                if gc._executor_triggered:
+                    entries.append(node_guards[gc.handle.pointer])
+        if plan.cold:
+            entries += plan.ready("client")
+            entries += plan.ready("service")
+        if len(entries) > 1:
+            entries.sort(key=lambda e: e[0])
+        for _, kind, entity, owner in entries:
+            if not entity.callback_group.can_execute(entity):
+                continue
+            if kind == "sub" and id(entity) in plan.direct:
+                ready.append((_DirectTake(entity), entity, owner))
+            else:
+                fn = self._takes[kind]
+                ready.append((self._make_handler(entity, owner, fn), entity, owner))
 
     def _drop_plan(self) -> None:
         self._recheck = True
