@@ -1,11 +1,12 @@
-"""With a constraint that never binds, the PI-type algorithms are PPO.
+"""With a constraint that never binds, the multiplier-based algorithms are PPO.
 
-ACPO's cost weight is ``w = clip(λ + ρ L_c, 0, σ)`` and CPPOPID's ``λ = max(0, K_p e + K_i Σe +
-K_d Δe)``; with a cost far below the limit both are 0 from the first epoch on, and the actor
-step is PPO's clipped surrogate on the reward advantage alone. On a task whose cost stays below
-the limit the three must then train the same actor, bit for bit: the Table 1 campaign's Ant
-cells of ACPO and CPPOPID (cost ~11 against the limit 25, the controllers' setpoints 15 and
-25) are identical runs for this reason, not by a mix-up of records.
+ACPO's cost weight is ``w = clip(λ + ρ L_c, 0, σ)``, CPPOPID's ``λ = max(0, K_p e + K_i Σe +
+K_d Δe)`` and PPO-Lag's ``λ = max(0, λ + Adam step on (Ĵ_c − b))``; with a cost far below the
+limit each is 0 from the first update on, and the actor step is PPO's clipped surrogate on
+the reward advantage alone. On a task whose cost stays below the limit they must then train
+the same actor, bit for bit: the Table 1 campaign's Ant cells of ACPO, CPPOPID and PPO-Lag
+(cost ~11 against the limit 25) are one and the same run for this reason, not a mix-up of
+records.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def _train(run_dir, algo: str, limit: float) -> tuple[dict, list[dict]]:
     return actor, read_metrics(run_dir)
 
 
-@pytest.mark.parametrize("algo", ["acpo", "cppo_pid"])
+@pytest.mark.parametrize("algo", ["acpo", "cppo_pid", "ppo_lag"])
 def test_a_slack_constraint_trains_ppos_actor(tmp_path, algo):
     ppo, ppo_records = _train(tmp_path / "ppo", "ppo", 1e6)
     other, records = _train(tmp_path / algo, algo, 1e6)
