@@ -722,6 +722,52 @@ def paper_layout(task: str, rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def combined_table(rows_by_task: dict[str, list[Row]], limit: float, cells: int) -> str:
+    """Every task's cells in one table, the paper's beside ours: deterministic evaluation, mean
+    ± std over its episodes (the means of several seeds averaged, their spread in brackets);
+    a cost above ``limit`` in bold. Then how many of the ``cells`` asked for are evaluated and
+    on how many tasks ACPO's cost is within the limit."""
+    lines = [
+        "| task | algorithm | reward | cost | paper: reward / cost |",
+        "|---|---|---|---|---|",
+    ]
+    done = acpo_tasks = acpo_within = 0
+    for task, rows in rows_by_task.items():
+        paper = PAPER_TABLE1.get(task, {})
+        first = True
+        for row in rows:
+            evals = [r for r in row.runs if r.finished and r.eval_ret is not None]
+            if not evals:
+                continue
+            done += 1
+            ret = float(np.mean([r.eval_ret for r in evals]))
+            ret_sd = float(np.mean([r.eval_ret_std for r in evals]))
+            cost = float(np.mean([float(r.eval_cost[0]) for r in evals]))
+            cost_sd = float(np.mean([float(np.asarray(r.eval_cost_std)[0]) for r in evals]))
+            reward_cell, cost_cell = fmt(ret, ret_sd), fmt(cost, cost_sd)
+            if len(evals) > 1:
+                reward_cell += f" [seeds ± {fmt(float(np.std([r.eval_ret for r in evals])))}]"
+            if cost > limit:
+                cost_cell = f"**{cost_cell}**"
+            if row.algo == "acpo":
+                acpo_tasks += 1
+                acpo_within += cost <= limit
+            if row.algo in paper:
+                (pr, pr_sd), (pc, pc_sd) = paper[row.algo]
+                theirs = f"{fmt(pr, pr_sd)} / {fmt(pc, pc_sd)}"
+            else:
+                theirs = "(not in the paper)"
+            name = task if first else ""
+            first = False
+            lines.append(f"| {name} | {row.algo} | {reward_cell} | {cost_cell} | {theirs} |")
+    lines.append("")
+    lines.append(
+        f"{done} of the {cells} cells are evaluated; ACPO's deterministic cost is within the "
+        f"limit ({limit:g}) on {acpo_within} of the {acpo_tasks} tasks it has a cell on."
+    )
+    return "\n".join(lines)
+
+
 def summary_figure(
     points: dict[str, list[tuple[str, float, float, float | None]]], limit: float, path: Path
 ) -> None:
@@ -813,7 +859,10 @@ def report_task(
                 )
             ret = float(np.mean([r.ret for r in done]))
             points.append((row.algo, ret, float(np.mean([r.cost[0] for r in done])), eval_pt))
+    if not rows:  # nothing trained yet: no empty task directory, no empty panel
+        return text, None
     args.summary_points[task] = points
+    args.summary_rows[task] = rows
     task_dir.mkdir(parents=True, exist_ok=True)
     (task_dir / "results.md").write_text(text + f"\nCommand:\n\n    {command}\n")
     png = None
@@ -934,6 +983,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     plans = make_plans(args, per_algo, run_over)
     args.summary_points = {}
+    args.summary_rows = {}
     command = "python bench/learning.py " + shlex.join(argv)
     date = datetime.date.today().isoformat()
 
@@ -1001,14 +1051,24 @@ def main(argv: list[str] | None = None) -> int:
     for task in args.tasks:
         text, png = report_task(task, plans, args, command, date)
         print("\n" + text)
-        print(f"learning: wrote {args.out / task / 'results.md'}" + (f" and {png}" if png else ""))
+        if task in args.summary_rows:
+            wrote = f"learning: wrote {args.out / task / 'results.md'}"
+            print(wrote + (f" and {png}" if png else ""))
         blocks.append(text + (f"\nCurves: `{png}`.\n" if png else ""))
     summary = (
         f"## Learning: {', '.join(args.tasks)}, {args.steps:,} steps, {len(args.algos)} "
         f"algorithms x {len(args.seeds)} seeds — {date}\n\n"
         f"Command ({args.jobs} runs at a time, {os.cpu_count()} cores, N = {args.num_envs}):\n\n"
-        f"    {command}\n\n" + "\n".join(blocks)
+        f"    {command}\n\n"
     )
+    if args.eval_episodes > 0 and args.summary_rows:
+        limit = float(configs[args.algos[0]].cost_limit[0])
+        summary += (
+            "### All tasks, deterministic evaluation against the paper's Table 1\n\n"
+            + combined_table(args.summary_rows, limit, len(args.tasks) * len(args.algos))
+            + "\n\n"
+        )
+    summary += "\n".join(blocks)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text(summary)
     if args.summary_points and not args.no_plot:

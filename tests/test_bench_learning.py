@@ -367,3 +367,38 @@ def test_results_records_redraw_the_table(bench, tmp_path, capsys):
     assert table_rows(text)["ppo_lag"][:6] == table_runs["ppo_lag"][:6]
     assert table_rows(text)["ppo_lag"][5] != "—"  # the evaluation was found without checkpoints
     assert "| Reward |" in text and "| Cost (<25) |" in text
+
+
+def test_combined_table_marks_costs_over_the_limit_and_counts_acpo(bench):
+    def run(ret, cost, finished=True):
+        return bench.RunResult(
+            seed=0,
+            finished=finished,
+            epochs=100 if finished else 40,
+            eval_ret=ret,
+            eval_cost=np.array([cost]),
+            eval_ret_std=1.0,
+            eval_cost_std=np.array([2.0]),
+        )
+
+    rows = {
+        "SafetyHalfCheetahVelocity-v1": [
+            bench.Row("acpo", "25", 1, [run(2000.0, 30.0)]),
+            bench.Row("ppo_lag", "25", 1, [run(2500.0, 5.0)]),
+        ],
+        "SafetySwimmerVelocity-v1": [
+            bench.Row("acpo", "25", 1, [run(50.0, 12.0)]),
+            bench.Row("cpo", "25", 1, [run(40.0, 3.0, finished=False)]),  # still training
+        ],
+    }
+    text = bench.combined_table(rows, 25.0, 12)
+    lines = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in text.splitlines()}
+    acpo_hc = lines[("SafetyHalfCheetahVelocity-v1", "acpo")]
+    assert "**30.0 ± 2.0**" in acpo_hc and "3005 ± 6 / 5.14 ± 2.22" in acpo_hc
+    assert "| 5.00 ± 2.00 | (not in the paper) |" in lines[("", "ppo_lag")]
+    assert "| 12.0 ± 2.0 |" in lines[("SafetySwimmerVelocity-v1", "acpo")]
+    assert ("", "cpo") not in lines  # not evaluated yet: no row
+    assert text.endswith(
+        "3 of the 12 cells are evaluated; ACPO's deterministic cost is within the limit (25) "
+        "on 1 of the 2 tasks it has a cell on."
+    )
