@@ -778,7 +778,7 @@ def summary_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = sorted(points)
+    tasks = list(points)  # in the order asked for (--tasks)
     cols = min(4, len(tasks))
     rows_n = -(-len(tasks) // cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.6 * rows_n), squeeze=False)
