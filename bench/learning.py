@@ -689,6 +689,22 @@ PAPER_TABLE1: dict[str, dict[str, tuple[tuple[float, float], tuple[float, float]
 }
 
 
+def eval_point(row: Row) -> tuple[list[RunResult], float, float, float, float] | None:
+    """A row's deterministic evaluation over its finished seeds: the runs, then reward mean and
+    ± and (first) cost mean and ±, each seed's mean averaged and its ± averaged; None if none
+    is evaluated yet."""
+    evals = [r for r in row.runs if r.finished and r.eval_ret is not None]
+    if not evals:
+        return None
+    return (
+        evals,
+        float(np.mean([r.eval_ret for r in evals])),
+        float(np.mean([r.eval_ret_std for r in evals])),
+        float(np.mean([float(r.eval_cost[0]) for r in evals])),
+        float(np.mean([float(np.asarray(r.eval_cost_std)[0]) for r in evals])),
+    )
+
+
 def paper_layout(task: str, rows: list[Row]) -> str:
     """The task in the paper's Table 1 layout: a Reward and a Cost row, one column per
     algorithm; ours is the deterministic evaluation, mean ± std over its episodes (seeds
@@ -701,18 +717,14 @@ def paper_layout(task: str, rows: list[Row]) -> str:
     for label, index in (("Reward", 0), ("Cost (<25)", 1)):
         cells = []
         for row in rows:
-            evals = [r for r in row.runs if r.finished and r.eval_ret is not None]
-            if not evals:
+            point = eval_point(row)
+            if point is None:
                 cell = "—"
             else:
-                if index == 0:
-                    means = [r.eval_ret for r in evals]
-                    stds = [r.eval_ret_std for r in evals]
-                else:
-                    means = [float(r.eval_cost[0]) for r in evals]
-                    stds = [float(np.asarray(r.eval_cost_std)[0]) for r in evals]
-                cell = fmt(float(np.mean(means)), float(np.mean(stds)))
+                evals = point[0]
+                cell = fmt(point[1 + 2 * index], point[2 + 2 * index])
                 if len(evals) > 1:
+                    means = [r.eval_ret if index == 0 else float(r.eval_cost[0]) for r in evals]
                     cell += f" [seeds ± {fmt(float(np.std(means)))}]"
             if row.algo in paper:
                 m, sd = paper[row.algo][index]
@@ -736,14 +748,11 @@ def combined_table(rows_by_task: dict[str, list[Row]], limit: float, cells: int)
         paper = PAPER_TABLE1.get(task, {})
         first = True
         for row in rows:
-            evals = [r for r in row.runs if r.finished and r.eval_ret is not None]
-            if not evals:
+            point = eval_point(row)
+            if point is None:
                 continue
             done += 1
-            ret = float(np.mean([r.eval_ret for r in evals]))
-            ret_sd = float(np.mean([r.eval_ret_std for r in evals]))
-            cost = float(np.mean([float(r.eval_cost[0]) for r in evals]))
-            cost_sd = float(np.mean([float(np.asarray(r.eval_cost_std)[0]) for r in evals]))
+            evals, ret, ret_sd, cost, cost_sd = point
             reward_cell, cost_cell = fmt(ret, ret_sd), fmt(cost, cost_sd)
             if len(evals) > 1:
                 reward_cell += f" [seeds ± {fmt(float(np.std([r.eval_ret for r in evals])))}]"
