@@ -83,6 +83,14 @@ class VectorEnv:
         self.cost_names = tuple(self.envs[0].unwrapped.cost_names)
         self.num_costs = len(self.cost_names)
         self._obs = np.zeros((num_envs, self.obs_dim), np.float32)
+        # Envs with a ``lean_step`` (HalfCheetah) are stepped through it, past gymnasium's
+        # TimeLimit and OrderEnforcing wrappers, whose work the vector does itself: the
+        # episode's step count and the check that the envs were reset.
+        unwrapped = [env.unwrapped for env in self.envs]
+        self._lean = [u.lean_step for u in unwrapped] if _has_lean_step(unwrapped) else None
+        self._max_steps = self.envs[0].spec.max_episode_steps if self.envs[0].spec else None
+        self._elapsed = [0] * num_envs
+        self._was_reset = False
 
     def scale_action(self, action: np.ndarray) -> np.ndarray:
         """Unscaled policy actions ``(N, act_dim)`` -> env actions within the bounds."""
@@ -93,6 +101,8 @@ class VectorEnv:
         for i, env in enumerate(self.envs):
             obs, _ = env.reset(seed=epoch_seed(self.seed, epoch, self.index_offset + i))
             self._obs[i] = obs
+        self._elapsed = [0] * self.num_envs
+        self._was_reset = True
         return self._obs.copy()
 
     def step(self, action: np.ndarray) -> VectorStep:
@@ -104,15 +114,45 @@ class VectorEnv:
         cost = np.empty((n, self.num_costs), np.float32)
         terminated = np.empty(n, bool)
         truncated = np.empty(n, bool)
-        for i, env in enumerate(self.envs):
-            o, r, term, trunc, info = env.step(env_actions[i])
-            next_obs[i] = o
-            reward[i], cost[i] = r, info["cost"]
-            terminated[i], truncated[i] = term, trunc
-            if term or trunc:
-                o, _ = env.reset()
-            self._obs[i] = o
+        if self._lean is None:
+            for i, env in enumerate(self.envs):
+                o, r, term, trunc, info = env.step(env_actions[i])
+                next_obs[i] = o
+                reward[i], cost[i] = r, info["cost"]
+                terminated[i], truncated[i] = term, trunc
+                if term or trunc:
+                    o, _ = env.reset()
+                self._obs[i] = o
+        else:
+            self._lean_step(env_actions, next_obs, reward, cost, terminated, truncated)
         return VectorStep(self._obs.copy(), next_obs, reward, cost, terminated, truncated)
+
+    def _lean_step(self, env_actions, next_obs, reward, cost, terminated, truncated) -> None:
+        """:meth:`step` through the envs' ``lean_step``, with gymnasium's checks done here
+        instead of in its wrappers: the action's shape (the env's own step), the reset before
+        the first step (OrderEnforcing) and the truncation at ``max_episode_steps``
+        (TimeLimit: ``elapsed >= max_episode_steps``)."""
+        if not self._was_reset:
+            raise gymnasium.error.ResetNeeded("VectorEnv.step before reset_epoch")
+        if env_actions.shape != (self.num_envs, self.act_dim):
+            raise ValueError(
+                f"Action dimension mismatch. Expected {(self.num_envs, self.act_dim)}, "
+                f"found {env_actions.shape}"
+            )
+        # One Python value per env, written into the arrays at the end (an element write
+        # into a numpy array costs more than the list append).
+        lean = zip(self._lean, env_actions, next_obs, strict=True)
+        results = [step(a, o) for step, a, o in lean]
+        rewards, costs, ends = zip(*results, strict=True)
+        reward[:], terminated[:] = rewards, ends
+        cost[:] = np.asarray(costs, np.float32).reshape(self.num_envs, -1)
+        limit = self._max_steps
+        elapsed = self._elapsed = [k + 1 for k in self._elapsed]
+        truncated[:] = [limit is not None and k >= limit for k in elapsed]
+        self._obs[:] = next_obs
+        for i in np.flatnonzero(terminated | truncated):
+            self._obs[i], _ = self.envs[i].reset()
+            elapsed[i] = 0
 
     def render_first(self) -> np.ndarray:
         """A frame ``(height, width, 3)`` uint8 of env 0 (``render_size`` must have been given)."""
@@ -123,6 +163,15 @@ class VectorEnv:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def _has_lean_step(unwrapped: list) -> bool:
+    """Whether every env steps through a ``lean_step`` (not when one renders to a window,
+    which gymnasium's step does after the physics)."""
+    return all(
+        callable(getattr(u, "lean_step", None)) and getattr(u, "render_mode", None) != "human"
+        for u in unwrapped
+    )
 
 
 def _rendering_env(task: str, size: tuple[int, int], kwargs: dict) -> gymnasium.Env:

@@ -115,18 +115,17 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
     robot = "HalfCheetah"
     reward_term_keys = ("reward_run", "reward_ctrl")
 
-    def _v4_step(self, action):
-        """``HalfCheetahEnv.step`` of gymnasium 1.x, inlined: ``do_simulation``'s shape check
-        and MuJoCo calls, the ``dt`` property, ``control_cost`` and ``_get_obs`` with the same
-        operations on the same dtypes (``np.add.reduce`` is what ``np.sum`` calls)."""
+    def _advance_into(self, action, observation: np.ndarray) -> tuple[float, float, float]:
+        """The arithmetic of ``HalfCheetahEnv.step`` of gymnasium 1.x, inlined: the MuJoCo
+        calls of ``do_simulation``, the ``dt`` property, ``control_cost`` and ``_get_obs``,
+        with the same operations on the same dtypes (``np.add.reduce`` is what ``np.sum``
+        calls). Writes the observation into ``observation`` (what ``np.concatenate`` of v4
+        would return, cast to that array's dtype); returns the x-position after the step, the
+        x-velocity and the control cost. ``action`` must have the model's shape."""
         model, data = self.model, self.data
-        if np.shape(action) != (model.nu,):
-            raise ValueError(
-                f"Action dimension mismatch. Expected {(model.nu,)}, found {np.shape(action)}"
-            )
-        qpos = data.qpos
+        qpos, qvel, ctrl, split = self._data_views()
         x_position_before = qpos[0]
-        data.ctrl[:] = action
+        ctrl[:] = action
         mujoco.mj_step(model, data, nstep=self.frame_skip)
         mujoco.mj_rnePostConstraint(model, data)
         x_position_after = qpos[0]
@@ -134,9 +133,33 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
             model.opt.timestep * self.frame_skip
         )
         ctrl_cost = self._ctrl_cost_weight * np.add.reduce(np.square(action))
+        first = 1 if self._exclude_current_positions_from_observation else 0
+        observation[:split] = qpos[first:]
+        observation[split:] = qvel
+        return x_position_after, x_velocity, ctrl_cost
+
+    def _data_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """``data.qpos``, ``data.qvel``, ``data.ctrl`` (MuJoCo builds a new array on every
+        attribute read) and where the velocities start in the observation; kept for as long
+        as ``self.data`` is the same object."""
+        data = self.data
+        views = getattr(self, "_views", None)
+        if views is None or views[0] is not data:
+            first = 1 if self._exclude_current_positions_from_observation else 0
+            split = self.model.nq - first
+            self._views = views = (data, data.qpos, data.qvel, data.ctrl, split)
+        return views[1:]
+
+    def _v4_step(self, action):
+        """``HalfCheetahEnv.step`` of gymnasium 1.x (the arithmetic: :meth:`_advance_into`)."""
+        model = self.model
+        if np.shape(action) != (model.nu,):
+            raise ValueError(
+                f"Action dimension mismatch. Expected {(model.nu,)}, found {np.shape(action)}"
+            )
+        observation = np.empty(self.observation_space.shape, np.float64)
+        x_position_after, x_velocity, ctrl_cost = self._advance_into(action, observation)
         forward_reward = self._forward_reward_weight * x_velocity
-        position = qpos[1:] if self._exclude_current_positions_from_observation else qpos
-        observation = np.concatenate((position, data.qvel))
         info = {
             "x_position": x_position_after,
             "x_velocity": x_velocity,
@@ -146,6 +169,16 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
         if self.render_mode == "human":
             self.render()
         return observation, forward_reward - ctrl_cost, False, False, info
+
+    def lean_step(self, action, observation: np.ndarray) -> tuple[float, float, bool]:
+        """:meth:`step` without ``info``, for :class:`~safe_sim_bridge.vector.VectorEnv`:
+        the observation is written into ``observation``; returns ``(reward, cost,
+        terminated)``, the same numbers as :meth:`step`'s. The vector steps past gymnasium's
+        wrappers through it (it checks the action's shape and keeps the time limit itself):
+        at eight envs, a vector step then spends about half as long outside MuJoCo."""
+        _, x_velocity, ctrl_cost = self._advance_into(action, observation)
+        reward = self._forward_reward_weight * x_velocity - ctrl_cost
+        return reward, 1.0 if x_velocity > self.velocity_threshold else 0.0, False
 
 
 class SafetyAntVelocityEnv(_SafeVelocityMixin, AntEnv):
