@@ -92,3 +92,17 @@ def test_the_graph_trains_every_algorithm_like_the_offline_runner(tmp_path, algo
     assert len(graph) == len(offline) == 2
     for got, want in zip(without_timing(graph), without_timing(offline), strict=True):
         assert got == pytest.approx(want, rel=1e-5, abs=1e-6, nan_ok=True)
+
+
+@pytest.mark.parametrize(
+    ("algo", "extra", "decays"),
+    [("acpo", [], False), ("acpo", ["--preset=acpo-code"], True), ("ppo_lag", [], True)],
+)
+def test_actor_lr_schedule_of_the_defaults(tmp_path, algo, extra, decays):
+    """ACPO's default actor LR is constant (its controller acts through the policy's steps
+    to the last epoch); its published presets and the baselines decay it linearly to 0."""
+    assert train_cli.main([f"--algo={algo}", *extra, *flags(tmp_path, 3)]) == 0
+    lrs = [r["train/lr_actor"] for r in read_metrics(tmp_path)]
+    # logged before the epoch's decay step: 3e-4, then 2/3 and 1/3 of it
+    expected = [3e-4 * (1.0 - e / 3.0) for e in range(3)] if decays else [3e-4] * 3
+    assert lrs == pytest.approx(expected)

@@ -52,7 +52,7 @@
     critic_hidden: [64, 64]
     actor_lr: 0.0003
     critic_lr: 0.0003
-    lr_decay: true
+    lr_decay: false
     batch_size: 64
     update_iters: 40
     target_kl: 0.02

@@ -53,9 +53,17 @@ class ACPOConfig(OnPolicyConfig):
     the constraint needs, as the exact penalty must be, paper Lemma 2); a 40 % margin below
     the limit (the PI loop lags a rising cost by a few units, a 5-epoch mean of a navigation
     task's cost spreads by ±5–14, and the mean action costs more than the sampled one that
-    trained). ``preset_config('acpo-code')`` and
-    ``preset_config('paper')`` give the published variants.
+    trained); a constant actor LR (no decay to 0: the controller acts through the policy's
+    steps, so a decayed LR leaves the last epochs of every run, whatever its length, without
+    control). ``preset_config('acpo-code')`` and ``preset_config('paper')`` give the published
+    variants.
     """
+
+    lr_decay: bool = option(
+        False,
+        "decay the actor LR linearly to 0 over all epochs (off for ACPO: the controller acts "
+        "through the policy's steps until the last epoch)",
+    )
 
     rho: float = option(0.1, "ADMM penalty rho (proportional gain on the residual)", low=0.0)
     xi_lr: float = option(
@@ -123,6 +131,7 @@ class ACPOConfig(OnPolicyConfig):
 #:   epochs (App. D).
 PRESETS: dict[str, dict[str, Any]] = {
     "acpo-code": {
+        "lr_decay": True,
         "rho": 0.01,
         "xi_lr": 0.1,
         "lambda_lr": 0.0002,
@@ -137,6 +146,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "lambda_projection": "none",
     },
     "paper": {
+        "lr_decay": True,
         "rho": 0.01,
         "xi_lr": 0.1,
         "lambda_lr": 0.0002,
