@@ -175,7 +175,7 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
         the observation is written into ``observation``; returns ``(reward, cost,
         terminated)``, the same numbers as :meth:`step`'s. The vector steps past gymnasium's
         wrappers through it (it checks the action's shape and keeps the time limit itself):
-        at eight envs, a vector step then spends about half as long outside MuJoCo."""
+        an 8-env vector step took 525-530 µs instead of 587-595 (``bench/RESULTS.md``)."""
         _, x_velocity, ctrl_cost = self._advance_into(action, observation)
         reward = self._forward_reward_weight * x_velocity - ctrl_cost
         return reward, 1.0 if x_velocity > self.velocity_threshold else 0.0, False
