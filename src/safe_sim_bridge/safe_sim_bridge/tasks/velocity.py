@@ -123,7 +123,7 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
         would return, cast to that array's dtype); returns the x-position after the step, the
         x-velocity and the control cost. ``action`` must have the model's shape."""
         model, data = self.model, self.data
-        qpos, qvel, ctrl, split = self._data_views()
+        qpos, positions, qvel, ctrl, split = self._data_views()
         x_position_before = qpos[0]
         ctrl[:] = action
         mujoco.mj_step(model, data, nstep=self.frame_skip)
@@ -133,21 +133,21 @@ class SafetyHalfCheetahVelocityEnv(_SafeVelocityMixin, HalfCheetahEnv):
             model.opt.timestep * self.frame_skip
         )
         ctrl_cost = self._ctrl_cost_weight * np.add.reduce(np.square(action))
-        first = 1 if self._exclude_current_positions_from_observation else 0
-        observation[:split] = qpos[first:]
+        observation[:split] = positions
         observation[split:] = qvel
         return x_position_after, x_velocity, ctrl_cost
 
-    def _data_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """``data.qpos``, ``data.qvel``, ``data.ctrl`` (MuJoCo builds a new array on every
-        attribute read) and where the velocities start in the observation; kept for as long
-        as ``self.data`` is the same object."""
+    def _data_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """``data.qpos``, its observed part, ``data.qvel``, ``data.ctrl`` (MuJoCo builds a new
+        array on every attribute read) and where the velocities start in the observation;
+        kept for as long as ``self.data`` is the same object."""
         data = self.data
         views = getattr(self, "_views", None)
         if views is None or views[0] is not data:
-            first = 1 if self._exclude_current_positions_from_observation else 0
-            split = self.model.nq - first
-            self._views = views = (data, data.qpos, data.qvel, data.ctrl, split)
+            qpos = data.qpos
+            positions = qpos[1:] if self._exclude_current_positions_from_observation else qpos
+            views = (data, qpos, positions, data.qvel, data.ctrl, len(positions))
+            self._views = views
         return views[1:]
 
     def _v4_step(self, action):
