@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -86,7 +87,17 @@ def _kl_of_flat(actor, obs, mean_old, log_std_old):
     return kl
 
 
-@pytest.mark.parametrize("product", [gaussian_fisher_vector_product, kl_hessian_vector_product])
+@pytest.mark.parametrize(
+    "product",
+    [
+        gaussian_fisher_vector_product,
+        # blocks of 4 states over 11: two full blocks and a short one
+        functools.partial(gaussian_fisher_vector_product, block_rows=4),
+        functools.partial(gaussian_fisher_vector_product, block_rows=1),
+        kl_hessian_vector_product,
+    ],
+    ids=["fisher", "fisher-blocks-of-4", "fisher-blocks-of-1", "kl-hessian"],
+)
 def test_fisher_vector_product_matches_the_explicit_kl_hessian(product):
     actor, obs = _tiny_actor()
     with torch.no_grad():
@@ -104,7 +115,8 @@ def test_fisher_vector_product_matches_the_explicit_kl_hessian(product):
         torch.testing.assert_close(fvp(v), hessian @ v + damping * v, rtol=1e-9, atol=1e-12)
 
 
-def test_fisher_vector_product_equals_the_analytic_gaussian_fisher():
+@pytest.mark.parametrize("block_rows", [11, 4, 100])
+def test_fisher_vector_product_equals_the_analytic_gaussian_fisher(block_rows):
     """At θ_old the KL Hessian is Jᵀ diag(σ⁻², 2) J / N, J the Jacobian of (mean, log_std)."""
     actor, obs = _tiny_actor()
     n = obs.shape[0]
@@ -127,9 +139,32 @@ def test_fisher_vector_product_equals_the_analytic_gaussian_fisher():
     inv_var = torch.exp(-2.0 * log_std_old)
     weights = torch.cat([inv_var.repeat(n) / n, torch.full((2,), 2.0, dtype=torch.float64)])
     fisher = jac.T @ (weights[:, None] * jac)
-    fvp = gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, damping=0.0)
+    fvp = gaussian_fisher_vector_product(
+        actor, obs, mean_old, log_std_old, damping=0.0, block_rows=block_rows
+    )
     v = torch.randn(theta.numel(), generator=torch.Generator().manual_seed(2), dtype=torch.float64)
     torch.testing.assert_close(fvp(v), fisher @ v, rtol=1e-9, atol=1e-12)
+
+
+def test_fisher_vector_product_in_blocks_equals_one_block_in_float32():
+    """The product of the default blocks over a batch of several blocks (and a short last
+    one) equals the whole-batch product to float32 rounding, and leaves ``v`` untouched."""
+    torch.manual_seed(3)
+    actor = GaussianActor(17, 6, (64, 64))
+    obs = torch.randn(5000, 17)
+    with torch.no_grad():
+        mean_old, log_std_old = actor(obs)
+    whole = gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, 0.1, 5000)
+    blocked = gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, 0.1, 2048)
+    v = torch.randn(flat_params(list(actor.parameters())).numel())
+    kept = v.clone()
+    expected = whole(v)
+    torch.testing.assert_close(
+        blocked(v), expected, rtol=1e-5, atol=1e-6 * float(expected.abs().max())
+    )
+    assert torch.equal(v, kept)
+    with pytest.raises(ValueError, match="block_rows"):
+        gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, 0.1, 0)
 
 
 def test_flat_parameter_helpers_round_trip():

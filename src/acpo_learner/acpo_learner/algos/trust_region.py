@@ -98,6 +98,15 @@ def conjugate_gradient(
 
 
 # ---------------------------------------------------------------- Fisher-vector product
+#: States per block of :func:`gaussian_fisher_vector_product`: a block's activations and
+#: tangents (2 048 × 64 floats, 512 KiB each) stay in a core's L2 cache between the forward
+#: and the backward half of a product, where whole-batch ones (5 MB at 20 000 states) are
+#: read back from memory by every elementwise step. Measured on 20 000 HalfCheetah states
+#: (64-64 actor, one core): 25 ms per product against 31–34 ms unblocked; 512-row blocks
+#: lose it again to operator dispatch (``bench/RESULTS.md``, 2026-12-18).
+FISHER_BLOCK_ROWS = 2048
+
+
 @torch.no_grad()
 def gaussian_fisher_vector_product(
     actor: GaussianActor,
@@ -105,6 +114,7 @@ def gaussian_fisher_vector_product(
     mean_old: torch.Tensor,
     log_std_old: torch.Tensor,
     damping: float,
+    block_rows: int = FISHER_BLOCK_ROWS,
 ) -> FisherProduct:
     """``v -> (∇²_θ KL_D(θ) + damping I) v`` with ``KL_D`` the mean over ``obs (N, obs_dim)`` of
     ``KL(π_old(·|s) || π_θ(·|s))`` (summed over action dims), at ``θ = θ_old``: the actor's
@@ -118,40 +128,58 @@ def gaussian_fisher_vector_product(
     once: the same numbers as differentiating the KL twice (:func:`kl_hessian_vector_product`,
     which a test compares) at about half its cost; the 15-iteration conjugate gradients of
     CPO spend most of its update in these products.
+
+    The sum over states runs in blocks of ``block_rows`` states (:data:`FISHER_BLOCK_ROWS`),
+    each block's ``Jᵀ u`` added into the result: the same product, summed in another order
+    (equal to float rounding for any ``block_rows``).
     """
     del mean_old
+    if block_rows < 1:
+        raise ValueError(f"block_rows must be >= 1, got {block_rows}")
     net = actor.mean_net
     weights, biases = net.layer_params
     outputs = mlp_forward_saving(weights, biases, obs)  # [x, h_1, ..., y]
     slopes = [1.0 - h * h for h in outputs[1:-1]]  # tanh' at each hidden layer
+    n = obs.shape[0]
+    blocks = [  # per block: the inputs of every layer and tanh' at every hidden layer
+        (
+            [x[start : start + block_rows] for x in outputs[:-1]],
+            [s[start : start + block_rows] for s in slopes],
+        )
+        for start in range(0, n, block_rows)
+    ]
     params = list(actor.parameters())
     sizes = [p.numel() for p in params]
     position = {id(p): i for i, p in enumerate(params)}
     at_w = [position[id(w)] for w in weights]
     at_b = [position[id(b)] for b in biases]
     at_std = position[id(actor.log_std)]
-    scale = torch.exp(-2.0 * log_std_old.detach()) / obs.shape[0]  # σ_old⁻² / N
+    scale = torch.exp(-2.0 * log_std_old.detach()) / n  # σ_old⁻² / N
     layers = len(weights)
+    weights_t = [w.T.contiguous() for w in weights]
 
     @torch.no_grad()
     def fvp(v: torch.Tensor) -> torch.Tensor:
         chunks = [c.view_as(p) for c, p in zip(v.split(sizes), params, strict=True)]
         dw, db = [chunks[i] for i in at_w], [chunks[i] for i in at_b]
-        # In place where a product's result is not needed again (the same arithmetic, fewer
-        # (N, 64) buffers allocated per product).
-        tangent = torch.addmm(db[0], outputs[0], dw[0])  # J v, layer by layer
-        for i in range(1, layers):
-            tangent = torch.addmm(db[i], outputs[i], dw[i]).addmm_(
-                tangent.mul_(slopes[i - 1]), weights[i]
-            )
-        grad = tangent.mul_(scale)
-        out: list[torch.Tensor] = [chunks[at_std] * 2.0] * len(params)
-        for i in range(layers - 1, -1, -1):  # Jᵀ (σ⁻² J v / N)
-            out[at_w[i]] = outputs[i].T @ grad
-            out[at_b[i]] = grad.sum(0)
-            if i:
-                grad = (grad @ weights[i].T).mul_(slopes[i - 1])
-        return torch.cat([o.reshape(-1) for o in out]) + damping * v
+        out = torch.zeros_like(v)
+        into = [c.view_as(p) for c, p in zip(out.split(sizes), params, strict=True)]
+        into[at_std].copy_(chunks[at_std]).mul_(2.0)
+        for inputs, slope in blocks:
+            # J v, layer by layer (in place where a product's result is not needed again:
+            # the same arithmetic, fewer buffers allocated per product).
+            tangent = torch.addmm(db[0], inputs[0], dw[0])
+            for i in range(1, layers):
+                tangent = torch.addmm(db[i], inputs[i], dw[i]).addmm_(
+                    tangent.mul_(slope[i - 1]), weights[i]
+                )
+            grad = tangent.mul_(scale)
+            for i in range(layers - 1, -1, -1):  # Jᵀ (σ⁻² J v / N), added block by block
+                into[at_w[i]].addmm_(inputs[i].T, grad)
+                into[at_b[i]].add_(grad.sum(0))
+                if i:
+                    grad = (grad @ weights_t[i]).mul_(slope[i - 1])
+        return out.add_(v, alpha=damping)
 
     return fvp
 
