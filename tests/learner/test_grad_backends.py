@@ -15,21 +15,34 @@ import numpy as np
 import pytest
 import torch
 
-from acpo_learner.algos import ALGORITHMS, get_algorithm
-from acpo_learner.algos.compiled import BACKEND_ENV, resolve_backend
+from acpo_learner.algos import ALGORITHMS, get_algorithm, on_policy_core
+from acpo_learner.algos.batch import Batch
+from acpo_learner.algos.compiled import (
+    BACKEND_ENV,
+    STEPS_PER_CALL,
+    minibatch_groups,
+    resolve_backend,
+)
 from acpo_learner.runner import rollout_epoch
 from safe_sim_bridge.vector import VectorEnv
 
 TASK, NUM_ENVS = "SafetyToyBudget-v0", 2
 
 
-def _train(name: str, backend: str, epochs: int = 2, **overrides):
+@pytest.fixture(autouse=True)
+def _two_steps_per_call(monkeypatch):
+    """Groups of 2 minibatches per compiled call: the grouped program, compiled in about half
+    the time of the default's 4 (the default has its own test below)."""
+    monkeypatch.setattr(on_policy_core, "STEPS_PER_CALL", 2)
+
+
+def _train(name: str, backend: str, epochs: int = 2, steps: int = 256, **overrides):
     """Two epochs of ``name`` on the toy task; the algorithm and each epoch's statistics."""
     env = VectorEnv(TASK, NUM_ENVS, seed=3)
     cls = get_algorithm(name)
     config = cls.config_class(
-        steps_per_epoch=256,  # 4 full minibatches of 64: one compiled program
-        total_steps=256 * epochs,
+        steps_per_epoch=steps,  # 256: 4 full minibatches of 64, two compiled calls of 2
+        total_steps=steps * epochs,
         update_iters=2,
         grad_backend=backend,
         cost_limit=(1.0,),  # the constraint binds from the first epoch
@@ -110,6 +123,30 @@ def test_compiled_acpo_variants(overrides):
     """Options that change the loss's shape: both slack forms, the cap, the entropy bonus."""
     hand = _train("acpo", "hand", **overrides)
     _assert_same_run(hand, _compiled("acpo", **overrides), rtol=2e-4, atol=2e-5)
+
+
+@pytest.mark.parametrize("name", ["ppo_lag", "cpo"])
+def test_the_default_group_and_the_minibatches_left_over(name, monkeypatch):
+    """The default steps per call, on an epoch of 5 full minibatches and a short one: a group
+    of 4, then the fifth and the short one alone (three programs). CPO's critics regress
+    without an actor step."""
+    monkeypatch.setattr(on_policy_core, "STEPS_PER_CALL", STEPS_PER_CALL)
+    assert STEPS_PER_CALL == 4
+    hand = _train(name, "hand", steps=5 * 64 + 32)
+    _assert_same_run(hand, _compiled(name, steps=5 * 64 + 32), rtol=2e-4, atol=2e-5)
+
+
+def test_minibatch_groups_keep_the_order_and_the_sizes():
+    rows = [4, 4, 4, 4, 4, 2]
+    batch = Batch(*(torch.arange(sum(rows)).float() for _ in range(7)), torch.zeros(1))
+    minibatches = list(batch.minibatches(4))
+    groups = list(minibatch_groups(iter(minibatches), 2))
+    assert [[mb.size for mb in g] for g in groups] == [[4, 4], [4, 4], [4], [2]]
+    flat = [mb for g in groups for mb in g]
+    assert all(a is b for a, b in zip(flat, minibatches, strict=True))
+    assert [len(g) for g in minibatch_groups(iter(minibatches), 4)] == [4, 1, 1]
+    assert [len(g) for g in minibatch_groups(iter(minibatches), 1)] == [1] * 6
+    assert [len(g) for g in minibatch_groups(iter(minibatches[:5]), 5)] == [5]
 
 
 def test_a_failed_compilation_falls_back_to_the_hand_backend(monkeypatch, caplog):

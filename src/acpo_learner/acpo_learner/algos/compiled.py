@@ -23,7 +23,8 @@ import logging
 import math
 import os
 import re
-from collections.abc import Callable, Sequence
+import types
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -52,6 +53,28 @@ def resolve_backend(name: str) -> str:
     if chosen not in BACKENDS[1:]:
         raise ValueError(f"{BACKEND_ENV}={chosen!r} is not one of {BACKENDS[1:]}")
     return chosen
+
+
+#: Minibatch steps per call of the compiled program (unrolled in it). Each call also costs
+#: dynamo's dispatch, the flattening of its arguments and the copy-back of the mutated
+#: buffers, ~15 % of a 128-row critic step; a group pays them once.
+STEPS_PER_CALL = 4
+
+
+def minibatch_groups(minibatches: Iterable[Batch], size: int) -> Iterator[tuple[Batch, ...]]:
+    """Consecutive minibatches in groups of ``size`` of equal rows; those left over (the last,
+    shorter minibatch of a pass, or fewer than ``size`` full ones) one at a time. So a pass
+    needs at most three programs: ``size`` full minibatches, one full, one short."""
+    pending: list[Batch] = []
+    for mb in minibatches:
+        if pending and mb.size != pending[0].size:
+            yield from ((x,) for x in pending)
+            pending = []
+        pending.append(mb)
+        if len(pending) == size:
+            yield tuple(pending)
+            pending = []
+    yield from ((x,) for x in pending)
 
 
 def _views(flat: torch.Tensor, shapes: Sequence[torch.Size], heads: int) -> list[torch.Tensor]:
@@ -103,6 +126,17 @@ def _adam(
     param.sub_(hyper[0] * exp_avg / denom)
 
 
+def _own_code(fn: Callable) -> Callable:
+    """``fn`` with a code object of its own. Dynamo keeps its compiled programs, and counts
+    them against its recompile limit (8), per code object: without this, every learner of a
+    process (a re-configured learner node, a test module) would add its up to three programs
+    to those of the learners before it, and the ninth would fall back to ``hand``. With it, a
+    learner's programs go when it goes."""
+    return types.FunctionType(
+        fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
+    )
+
+
 class CompileUnavailable(RuntimeError):
     """torch.compile failed on this machine (no C++ toolchain, an unsupported operator)."""
 
@@ -130,7 +164,7 @@ class CompiledStep:
         a_betas, a_eps, c_betas, c_eps = a_opt.betas, a_opt.eps, c_opt.betas, c_opt.eps
         reference = loss.reference if loss is not None else None
 
-        def step(
+        def one_step(
             actor_flat: torch.Tensor,
             critic_flat: torch.Tensor,
             a_m: torch.Tensor,
@@ -183,16 +217,41 @@ class CompiledStep:
             _adam(actor_flat, a_grad, a_m, a_v, a_hyper, a_betas, a_eps)
             return torch.stack([*stats.values(), value]), mse
 
+        def steps(
+            actor_flat: torch.Tensor,
+            critic_flat: torch.Tensor,
+            a_m: torch.Tensor,
+            a_v: torch.Tensor,
+            c_m: torch.Tensor,
+            c_v: torch.Tensor,
+            a_hyper: torch.Tensor,
+            c_hyper: torch.Tensor,
+            group: tuple[Batch, ...],
+            consts: tuple[torch.Tensor, ...],
+        ) -> tuple[torch.Tensor | None, torch.Tensor]:
+            # The minibatches of a group one after the other, unrolled: row k of the Adam
+            # scalars is the k-th step's.
+            rows, mses = [], []
+            for k, mb in enumerate(group):
+                row, mse = one_step(
+                    actor_flat, critic_flat, a_m, a_v, c_m, c_v, a_hyper[k], c_hyper[k], mb, consts
+                )
+                rows.append(row)
+                mses.append(mse)
+            stats = None if rows[0] is None else torch.stack(rows)
+            return stats, torch.stack(mses)
+
         self._step: Callable = torch.compile(
-            step, fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
+            _own_code(steps), fullgraph=True, dynamic=False, options={"cpp_wrapper": True}
         )
         self.train_actor = train_actor and reference is not None
         self.reference = reference
-        self.verified = False  # set after the first call compiled and ran
+        #: The group shapes (minibatches, rows each) whose program compiled and ran.
+        self.verified: set[tuple[int, int]] = set()
         self.keys: list[str] = []  # names of the stacked actor statistics
-        # Each step's Adam scalars, written in place through numpy views (no operator call).
-        self._a_hyper, self._c_hyper = torch.zeros(2), torch.zeros(2)
-        self._a_view, self._c_view = self._a_hyper.numpy(), self._c_hyper.numpy()
+        # Per group size, each step's Adam scalars, written in place through numpy views (no
+        # operator call).
+        self._hyper: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @staticmethod
     def _advance(optimizer, view) -> None:
@@ -202,6 +261,11 @@ class CompiledStep:
         beta1, beta2 = optimizer.betas
         view[0] = optimizer.lr / (1.0 - beta1**optimizer.step_count)
         view[1] = math.sqrt(1.0 - beta2**optimizer.step_count)
+
+    def _hyper_of(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if size not in self._hyper:
+            self._hyper[size] = (torch.zeros(size, 2), torch.zeros(size, 2))
+        return self._hyper[size]
 
     def _stat_keys(self, mb: Batch, consts: tuple[torch.Tensor, ...]) -> list[str]:
         """The names of the reference loss's statistics (one eager evaluation, once)."""
@@ -213,31 +277,37 @@ class CompiledStep:
         return [*stats, "loss/policy"]
 
     def __call__(
-        self, mb: Batch, consts: tuple[torch.Tensor, ...]
+        self, group: Sequence[Batch], consts: tuple[torch.Tensor, ...]
     ) -> tuple[torch.Tensor | None, list[str], torch.Tensor]:
-        """One step; returns the actor statistics stacked (None without an actor step), their
-        names, and each critic head's MSE."""
+        """The steps of ``group`` (minibatches of equal size), in order, in one call; returns
+        the actor statistics stacked per minibatch ``(len(group), S)`` (None without an actor
+        step), their names, and each minibatch's critic-head MSEs ``(len(group), heads)``."""
         core = self.core
         a_opt, c_opt = core.actor_optimizer, core.critic_optimizer
+        group = tuple(group)
         if self.train_actor and not self.keys:
-            self.keys = self._stat_keys(mb, consts)
-        self._advance(c_opt, self._c_view)
-        if self.train_actor:
-            self._advance(a_opt, self._a_view)
+            self.keys = self._stat_keys(group[0], consts)
+        a_hyper, c_hyper = self._hyper_of(len(group))
+        a_view, c_view = a_hyper.numpy(), c_hyper.numpy()
+        for k in range(len(group)):
+            self._advance(c_opt, c_view[k])
+            if self.train_actor:
+                self._advance(a_opt, a_view[k])
         args = (core.actor_flat, core.critic_flat, a_opt.exp_avg[0], a_opt.exp_avg_sq[0])
-        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], self._a_hyper, self._c_hyper)
-        args += (mb, tuple(consts))
-        if self.verified:
+        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], a_hyper, c_hyper)
+        args += (group, tuple(consts))
+        shape = (len(group), group[0].size)
+        if shape in self.verified:
             stats, mse = self._step(*args)
         else:
             try:  # compilation happens here, before any state is touched
                 stats, mse = self._compile_and_run(args)
             except Exception as error:
-                c_opt.step_count -= 1
+                c_opt.step_count -= len(group)
                 if self.train_actor:
-                    a_opt.step_count -= 1
+                    a_opt.step_count -= len(group)
                 raise CompileUnavailable(_summary(error)) from error
-            self.verified = True
+            self.verified.add(shape)
         return stats, self.keys, mse
 
     def _compile_and_run(self, args: tuple) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 
 from acpo_learner.algos.batch import Batch, EpochContext, PolicyEval
-from acpo_learner.algos.compiled import CompiledStep, CompileUnavailable, resolve_backend
+from acpo_learner.algos.compiled import (
+    STEPS_PER_CALL,
+    CompiledStep,
+    CompileUnavailable,
+    minibatch_groups,
+    resolve_backend,
+)
 from acpo_learner.algos.losses import ActorLoss, HandActorLoss, PolicyLoss
 from acpo_learner.algos.metrics import suffix
 from acpo_learner.algos.on_policy_config import OnPolicyConfig
@@ -245,12 +251,13 @@ class OnPolicyCore:
                 stance = torch.compiler.set_stance(
                     "default", skip_guard_eval_unsafe=pass_index > 0
                 )
+            per_call = 1 if compiled is None else STEPS_PER_CALL
             with stance:
-                for mb in shuffled.minibatches(bs):
-                    minibatches += 1
+                for group in minibatch_groups(shuffled.minibatches(bs), per_call):
+                    minibatches += len(group)
                     if compiled is not None:
                         try:
-                            row, keys, mse = compiled(mb, pass_consts)
+                            row, keys, mse = compiled(group, pass_consts)
                         except CompileUnavailable as error:
                             LOGGER.warning(
                                 "torch.compile failed (%s); using grad_backend=hand", error
@@ -263,10 +270,11 @@ class OnPolicyCore:
                             if row is not None:
                                 rows.append(row)
                             continue
-                    mse_rows.append(self._critic_step(mb))
-                    if train_actor:
-                        row, keys = self._actor_step(mb, step_loss)
-                        rows.append(row)
+                    for mb in group:
+                        mse_rows.append(self._critic_step(mb).unsqueeze(0))
+                        if train_actor:
+                            row, keys = self._actor_step(mb, step_loss)
+                            rows.append(row.unsqueeze(0))
             passes = pass_index + 1
             if train_actor:
                 kl = self.kl_old_new(batch)
@@ -276,9 +284,9 @@ class OnPolicyCore:
             if on_pass_end is not None:
                 on_pass_end(pass_index)
         stats: dict[str, float] = {}
-        if rows:
-            stats.update(zip(keys, (torch.stack(rows).sum(0) / minibatches).tolist(), strict=True))
-        mse_mean = torch.stack(mse_rows).mean(0)
+        if rows:  # (minibatches, S) and (minibatches, heads), in the order of the steps
+            stats.update(zip(keys, (torch.cat(rows).sum(0) / minibatches).tolist(), strict=True))
+        mse_mean = torch.cat(mse_rows).mean(0)
         stats["loss/value_reward"] = float(mse_mean[0])
         if self.num_costs:
             stats["loss/value_cost"] = float(mse_mean[1:].mean())
