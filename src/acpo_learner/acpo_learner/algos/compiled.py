@@ -12,9 +12,10 @@ runs the same arithmetic as ~25 fused kernels and matrix products (``bench/RESUL
 Numerically the result equals the eager backends' to float rounding (the fused kernels sum in
 another order); ``tests/learner/test_grad_backends.py`` compares whole updates.
 
-The program is specialised on the minibatch shape (the last minibatch of a pass may be
-smaller, giving a second program) and on the static configuration; per-epoch values (ACPO's
-shift, a multiplier) are tensor inputs, so an epoch never recompiles.
+One call runs :data:`STEPS_PER_CALL` consecutive minibatch steps of a pass, unrolled. The
+program is specialised on the group's shape (the minibatches left over at the end of a pass
+run one per call, giving up to two more programs) and on the static configuration; per-epoch
+values (ACPO's shift, a multiplier) are tensor inputs, so an epoch never recompiles.
 """
 
 from __future__ import annotations
@@ -130,8 +131,8 @@ def _own_code(fn: Callable) -> Callable:
     """``fn`` with a code object of its own. Dynamo keeps its compiled programs, and counts
     them against its recompile limit (8), per code object: without this, every learner of a
     process (a re-configured learner node, a test module) would add its up to three programs
-    to those of the learners before it, and the ninth would fall back to ``hand``. With it, a
-    learner's programs go when it goes."""
+    to those of the learners before it, and the ninth would fall back to ``hand``. With it, each
+    learner's programs are its own, and are freed with it."""
     return types.FunctionType(
         fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
     )
