@@ -141,10 +141,11 @@ def test_episode_window_keeps_the_last_episodes():
     assert clone.mean_cost().tolist() == window.mean_cost().tolist()
 
 
-def test_advantages_reward_standardized_cost_centered_only():
+def _filled(seed: int = 0) -> ACPO:
+    """An ACPO learner with one recorded epoch of random transitions (64 steps, 2 costs)."""
     config = ACPOConfig(total_steps=64, steps_per_epoch=64)
-    algo = ACPO(config, obs_dim=2, act_dim=1, num_envs=4, num_costs=2, seed=0)
-    rng = np.random.default_rng(0)
+    algo = ACPO(config, obs_dim=2, act_dim=1, num_envs=4, num_costs=2, seed=seed)
+    rng = np.random.default_rng(seed)
     while not algo.epoch_ready:
         obs = rng.normal(size=(4, 2)).astype(np.float32)
         action, logp = algo.act(obs)
@@ -160,12 +161,33 @@ def test_advantages_reward_standardized_cost_centered_only():
                 truncated=rng.random(4) < 0.1,
             )
         )
-    batch, stats = algo.core.prepare_batch()
+    return algo
+
+
+def test_advantages_reward_standardized_cost_centered_only():
+    batch, stats = _filled().core.prepare_batch()
     assert float(batch.adv_r.mean()) == pytest.approx(0.0, abs=1e-5)
     assert float(batch.adv_r.std(unbiased=False)) == pytest.approx(1.0, abs=1e-4)
     np.testing.assert_allclose(batch.adv_c.mean(0).numpy(), 0.0, atol=1e-5)
     assert float(batch.adv_c.std()) > 2.0  # not rescaled: costs are in [0, 5]
     assert stats["policy/behaviour_logp_gap"] < 1e-5  # acting and learning agree
+
+
+def test_the_critics_evaluate_the_batch_in_blocks_to_the_same_values(monkeypatch):
+    """Blocks of 24 rows over 64 (a short last one) and one block give the same batch, bit for
+    bit: a row's value depends on that row alone. Blocks of a handful of rows take another
+    matrix-product kernel, and agree to float rounding."""
+    from acpo_learner.algos import on_policy_core
+
+    whole, _ = _filled().core.prepare_batch()
+    for rows, exact in ((24, True), (5, False)):
+        monkeypatch.setattr(on_policy_core, "EVAL_BLOCK_ROWS", rows)
+        blocked, _ = _filled().core.prepare_batch()
+        for name, a, b in zip(whole._fields, whole, blocked, strict=True):
+            if exact:
+                assert torch.equal(a, b), name
+            else:
+                torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=name)
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")

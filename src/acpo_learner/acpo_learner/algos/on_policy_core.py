@@ -46,6 +46,11 @@ from acpo_msgs_py.transition import TransitionSpec
 
 LOGGER = logging.getLogger("acpo_learner")
 
+#: Rows per block when the critics evaluate the epoch's observations in
+#: :meth:`OnPolicyCore.prepare_batch` (2 heads × 4 096 × 64 floats: 2 MiB per layer,
+#: against 20 MiB for HalfCheetah's 40 000 observations at once).
+EVAL_BLOCK_ROWS = 4096
+
 
 class OnPolicyCore:
     """Networks, optimizers, rollout storage, normalizer and episode window of one learner."""
@@ -156,7 +161,13 @@ class OnPolicyCore:
         t, n, k = buf.steps, buf.num_envs, self.num_costs
         obs = self.policy.normalize(torch.from_numpy(buf.obs.reshape(t * n, -1)))
         next_obs = self.policy.normalize(torch.from_numpy(buf.next_obs.reshape(t * n, -1)))
-        values = self.critics(torch.cat([obs, next_obs])).T.double().numpy()  # (2TN, 1+K)
+        # In blocks of rows: the same values (a row's value depends on that row alone; bit for
+        # bit unless a block has only a handful of rows, which another matrix-product kernel
+        # rounds differently) without the whole batch's (H, 2TN, 64) activations at once, the
+        # largest transient of an epoch.
+        blocks = (*obs.split(EVAL_BLOCK_ROWS), *next_obs.split(EVAL_BLOCK_ROWS))
+        values = torch.cat([self.critics(x) for x in blocks], dim=1)  # (1+K, 2TN)
+        values = values.T.double().numpy()
         v, v_next = values[: t * n].reshape(t, n, 1 + k), values[t * n :].reshape(t, n, 1 + k)
         gammas = np.array([cfg.gamma] + [cfg.cost_gamma] * k)
         lams = np.array([cfg.gae_lambda] + [cfg.cost_gae_lambda] * k)
