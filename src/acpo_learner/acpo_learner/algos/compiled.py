@@ -166,17 +166,15 @@ class CompiledStep:
         reference = loss.reference if loss is not None else None
 
         def one_step(
-            actor_flat: torch.Tensor,
-            critic_flat: torch.Tensor,
-            a_m: torch.Tensor,
-            a_v: torch.Tensor,
-            c_m: torch.Tensor,
-            c_v: torch.Tensor,
+            buffers: tuple[torch.Tensor, ...],
             a_hyper: torch.Tensor,
             c_hyper: torch.Tensor,
             mb: Batch,
             consts: tuple[torch.Tensor, ...],
         ) -> tuple[torch.Tensor | None, torch.Tensor]:
+            # The flat parameters and the Adam moments, updated in place.
+            actor_flat, critic_flat, a_m, a_v, c_m, c_v = buffers
+
             # Critics: Σ_heads trained MSE (each head's parameters see only its own term),
             # + critic_l2 Σ param² per trained head; per-head clipping; Adam.
             def critic_objective(flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,12 +217,7 @@ class CompiledStep:
             return torch.stack([*stats.values(), value]), mse
 
         def steps(
-            actor_flat: torch.Tensor,
-            critic_flat: torch.Tensor,
-            a_m: torch.Tensor,
-            a_v: torch.Tensor,
-            c_m: torch.Tensor,
-            c_v: torch.Tensor,
+            buffers: tuple[torch.Tensor, ...],
             a_hyper: torch.Tensor,
             c_hyper: torch.Tensor,
             group: tuple[Batch, ...],
@@ -234,9 +227,7 @@ class CompiledStep:
             # scalars is the k-th step's.
             rows, mses = [], []
             for k, mb in enumerate(group):
-                row, mse = one_step(
-                    actor_flat, critic_flat, a_m, a_v, c_m, c_v, a_hyper[k], c_hyper[k], mb, consts
-                )
+                row, mse = one_step(buffers, a_hyper[k], c_hyper[k], mb, consts)
                 rows.append(row)
                 mses.append(mse)
             stats = None if rows[0] is None else torch.stack(rows)
@@ -294,9 +285,9 @@ class CompiledStep:
             self._advance(c_opt, c_view[k])
             if self.train_actor:
                 self._advance(a_opt, a_view[k])
-        args = (core.actor_flat, core.critic_flat, a_opt.exp_avg[0], a_opt.exp_avg_sq[0])
-        args += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0], a_hyper, c_hyper)
-        args += (group, tuple(consts))
+        buffers = (core.actor_flat, core.critic_flat, a_opt.exp_avg[0], a_opt.exp_avg_sq[0])
+        buffers += (c_opt.exp_avg[0], c_opt.exp_avg_sq[0])
+        args = (buffers, a_hyper, c_hyper, group, tuple(consts))
         shape = (len(group), group[0].size)
         if shape in self.verified:
             stats, mse = self._step(*args)
