@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 
 from acpo_learner.algos.batch import Batch, PolicyEval
@@ -241,9 +242,9 @@ class CompiledStep:
         #: The group shapes (minibatches, rows each) whose program compiled and ran.
         self.verified: set[tuple[int, int]] = set()
         self.keys: list[str] = []  # names of the stacked actor statistics
-        # Per group size, each step's Adam scalars, written in place through numpy views (no
-        # operator call).
-        self._hyper: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        # Per group size, each step's Adam scalars (actor, critics) and numpy views of them,
+        # through which they are written in place (no operator call).
+        self._hyper: dict[int, tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]] = {}
 
     @staticmethod
     def _advance(optimizer, view) -> None:
@@ -254,9 +255,10 @@ class CompiledStep:
         view[0] = optimizer.lr / (1.0 - beta1**optimizer.step_count)
         view[1] = math.sqrt(1.0 - beta2**optimizer.step_count)
 
-    def _hyper_of(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _hyper_of(self, size: int) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
         if size not in self._hyper:
-            self._hyper[size] = (torch.zeros(size, 2), torch.zeros(size, 2))
+            a_hyper, c_hyper = torch.zeros(size, 2), torch.zeros(size, 2)
+            self._hyper[size] = (a_hyper, c_hyper, a_hyper.numpy(), c_hyper.numpy())
         return self._hyper[size]
 
     def _stat_keys(self, mb: Batch, consts: tuple[torch.Tensor, ...]) -> list[str]:
@@ -279,8 +281,7 @@ class CompiledStep:
         group = tuple(group)
         if self.train_actor and not self.keys:
             self.keys = self._stat_keys(group[0], consts)
-        a_hyper, c_hyper = self._hyper_of(len(group))
-        a_view, c_view = a_hyper.numpy(), c_hyper.numpy()
+        a_hyper, c_hyper, a_view, c_view = self._hyper_of(len(group))
         for k in range(len(group)):
             self._advance(c_opt, c_view[k])
             if self.train_actor:
