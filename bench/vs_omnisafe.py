@@ -13,6 +13,11 @@ ratio, the whole-run ratio, the policy passes each ran per epoch and each proces
 * Ours: the offline runner with ``acpo-train``'s defaults (N = 8 envs, metrics, TensorBoard
   and a checkpoint every epoch, as a user's run writes them).
 
+``--set KEY=VALUE`` changes our side's config (OmniSafe's stays at its defaults), e.g.
+``--set focops_mask=omnisafe`` trains our FOCOPS with OmniSafe 0.5.0's broadcast loss, whose
+KL early stop ends epochs after a few passes where the per-state loss runs all 40
+(``docs/algorithms.md`` §6): the same algorithm on both sides.
+
 OmniSafe names: ppo_lag = PPOLag, cpo = CPO, focops = FOCOPS, cppo_pid = CPPOPID, p3o = P3O.
 OmniSafe has no ACPO; ``acpo`` is compared with OmniSafe's PPOLag, the same PPO loop.
 
@@ -55,8 +60,32 @@ OMNISAFE_NAME = {
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
-def train_ours(algo: str, task: str, epochs: int, steps_per_epoch: int, kl_stop: bool) -> dict:
-    """``acpo-train``'s defaults for ``epochs`` epochs in a scratch run dir; rates and passes."""
+def ours_overrides(items: list[str], algo: str) -> dict:
+    """``--set KEY=VALUE`` items as typed config values for ``algo`` (bench/learning.py's
+    rules: a key ``algo``'s config does not have is left to the other algorithms, and one no
+    selected algorithm has is an error)."""
+    if not items:
+        return {}
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
+    from learning import filter_overrides, parse_set
+
+    per_algo, run = filter_overrides(parse_set(items), [algo])
+    if run:
+        raise ValueError(f"--set {', '.join(run)}: run settings are not set in this bench")
+    return per_algo[algo]
+
+
+def train_ours(
+    algo: str,
+    task: str,
+    epochs: int,
+    steps_per_epoch: int,
+    kl_stop: bool,
+    overrides: dict | None = None,
+) -> dict:
+    """``acpo-train``'s defaults (and ``overrides``) for ``epochs`` epochs in a scratch run
+    dir; rates and passes."""
     from acpo_learner.algos import get_algorithm
     from acpo_learner.runner import RunConfig, train
 
@@ -64,6 +93,7 @@ def train_ours(algo: str, task: str, epochs: int, steps_per_epoch: int, kl_stop:
     with tempfile.TemporaryDirectory(prefix="acpo-bench-") as run_dir:
         run = RunConfig(task=task, algorithm=algo, run_dir=run_dir, progress=False)
         config = cls.config_class(
+            **(overrides or {}),
             total_steps=epochs * steps_per_epoch,
             steps_per_epoch=steps_per_epoch,
             kl_early_stop=kl_stop and cls.config_class().kl_early_stop,
@@ -119,6 +149,8 @@ def omnisafe_cmd(args, algo: str, task: str) -> list[str]:
 def ours_cmd(args, algo: str, task: str) -> list[str]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", algo, task]
     cmd += ["--epochs", str(args.epochs), "--steps-per-epoch", str(args.steps_per_epoch)]
+    for item in args.set:
+        cmd += ["--set", item]
     return cmd + (["--no-kl-stop"] if args.no_kl_stop else [])
 
 
@@ -165,13 +197,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=2, help="alternating repetitions")
     parser.add_argument("--core", type=int, default=0, help="CPU core every run is pinned to")
     parser.add_argument("--no-kl-stop", action="store_true", help="every pass, both libraries")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config value of our side, for the algorithms that have it (repeatable), e.g. "
+        "focops_mask=omnisafe: OmniSafe 0.5.0's FOCOPS loss",
+    )
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
     parser.add_argument("--json", help="append every run's result to this JSON-lines file")
     parser.add_argument("--child", nargs=2, metavar=("ALGO", "TASK"), help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        result = train_ours(*args.child, args.epochs, args.steps_per_epoch, not args.no_kl_stop)
+        algo, task = args.child
+        overrides = ours_overrides(args.set, algo)
+        result = train_ours(
+            algo, task, args.epochs, args.steps_per_epoch, not args.no_kl_stop, overrides
+        )
         Path(args.out).write_text(json.dumps(result))
         return 0
     if not args.omnisafe_python:
@@ -179,11 +223,20 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [a for a in args.algos if a not in OMNISAFE_NAME]
     if unknown:
         parser.error(f"no OmniSafe counterpart for {unknown}; choose from {list(OMNISAFE_NAME)}")
+    if args.set:
+        if str(HERE) not in sys.path:
+            sys.path.insert(0, str(HERE))
+        from learning import filter_overrides, parse_set
+
+        try:  # the same rules the children apply, checked before the first run
+            filter_overrides(parse_set(args.set), args.algos)
+        except ValueError as error:
+            parser.error(str(error))
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     print(
         f"vs_omnisafe: {started}, {os.cpu_count()} cores, "
         f"core {args.core}, {args.epochs} epoch(s) of {args.steps_per_epoch} steps, "
-        f"{args.reps} repetition(s)",
+        f"{args.reps} repetition(s)" + (f", ours with {' '.join(args.set)}" if args.set else ""),
         flush=True,
     )
     rows: list[dict] = []

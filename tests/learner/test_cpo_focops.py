@@ -206,6 +206,30 @@ def test_focops_mask_removes_the_gradient_of_samples_beyond_eta():
     np.testing.assert_allclose(g_ratio.numpy(), [-0.25 / 4.5, 1.0 / 4.5, 0.0], atol=1e-12)
 
 
+def test_focops_omnisafe_mask_keeps_the_advantage_term_of_samples_beyond_eta():
+    """OmniSafe 0.5.0's loss, mean(k m) − mean(m) mean(r Â^F)/λ_T: the third sample (k > η)
+    loses its KL term only, and every advantage term is weighted by the kept fraction 2/3."""
+    shift = torch.tensor([0.05, 0.1, 0.3], dtype=torch.float64, requires_grad=True)
+    batch, pe = _focops_batch(shift)
+    ratio = pe.ratio.clone().requires_grad_(True)
+    pe = pe._replace(ratio=ratio)
+    nu = torch.tensor([1.0]).double()
+    loss, stats = focops_actor_loss(batch, pe, nu, 1.5, 0.02, True, mask="omnisafe")
+    # k = (0.00125, 0.005, 0.045), Â^F = (0.25, −1, 1), r Â^F = (0.25, −1.2, 0.5).
+    expected_loss = (0.00125 + 0.005) / 3 - (2 / 3) * (-0.45 / 3) / 1.5
+    assert float(loss.detach()) == pytest.approx(expected_loss)
+    assert float(stats["focops/masked_fraction"]) == pytest.approx(1 / 3)
+    g_shift, g_ratio = torch.autograd.grad(loss, (shift, ratio))
+    np.testing.assert_allclose(g_shift.numpy(), [0.05 / 3, 0.1 / 3, 0.0], atol=1e-12)
+    expected = [-(2 / 3) * a / 4.5 for a in (0.25, -1.0, 1.0)]
+    np.testing.assert_allclose(g_ratio.numpy(), expected, atol=1e-12)
+
+
+def test_focops_mask_must_be_a_known_one():
+    with pytest.raises(ValueError, match="focops_mask"):
+        FOCOPSConfig(focops_mask="batch")
+
+
 # ---------------------------------------------------------------- update() on a tiny epoch
 STEPS, ENVS, HORIZON = 64, 2, 8
 

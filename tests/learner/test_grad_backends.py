@@ -125,6 +125,13 @@ def test_compiled_acpo_variants(overrides):
     _assert_same_run(hand, _compiled("acpo", **overrides), rtol=2e-4, atol=2e-5)
 
 
+def test_focops_omnisafe_mask_on_every_backend():
+    """OmniSafe's broadcast FOCOPS loss: hand, autograd and compiled give the same update."""
+    hand = _train("focops", "hand", focops_mask="omnisafe")
+    _assert_same_run(hand, _train("focops", "autograd", focops_mask="omnisafe"), 2e-4, 2e-5)
+    _assert_same_run(hand, _compiled("focops", focops_mask="omnisafe"), rtol=2e-4, atol=2e-5)
+
+
 @pytest.mark.parametrize("name", ["ppo_lag", "cpo"])
 def test_the_default_group_and_the_minibatches_left_over(name, monkeypatch):
     """The default steps per call, on an epoch of 5 full minibatches and a short one: a group

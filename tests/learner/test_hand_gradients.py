@@ -289,7 +289,11 @@ def test_critic_gradient_matches_autograd_with_l2_and_untrained_heads(train_cost
         assert all(float(g[1:].abs().max()) == 0.0 for g in ours)
 
 
-def test_focops_hand_gradient_matches_autograd_of_the_reference_form():
+@pytest.mark.parametrize("mask", ["per_state", "omnisafe"])
+def test_focops_hand_gradient_matches_autograd_of_the_reference_form(mask):
+    """Both masks: hand form == autograd of the reference form == the formula. For
+    ``omnisafe`` the formula is OmniSafe 0.5.0's own expression, whose KL is (B, 1) and
+    ratio × advantage (B,), so that it broadcasts to (B, B) before the mean."""
     from acpo_learner.core.networks import gaussian_kl
 
     torch.manual_seed(5)
@@ -314,17 +318,25 @@ def test_focops_hand_gradient_matches_autograd_of_the_reference_form():
 
     adv_over_t = focops_advantage(mb, nu, adv_norm=True) / temperature
     value, kl, keep, *g_ours = focops_loss_and_gradient(
-        ratio0, mean0, log_std0, mean_old, log_std_old, adv_over_t, eta
+        ratio0, mean0, log_std0, mean_old, log_std_old, adv_over_t, eta, mask=mask
     )
 
     ref = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
-    theirs, stats = focops_actor_loss(mb, PolicyEval(None, *ref), nu, temperature, eta, True)
+    theirs, stats = focops_actor_loss(mb, PolicyEval(None, *ref), nu, temperature, eta, True, mask)
     g_theirs = torch.autograd.grad(theirs, ref)
-    # The reference form is the spec's formula.
-    kl_ref = gaussian_kl(ref[1], ref[2], mean_old, log_std_old).detach()
-    keep_ref = (kl_ref <= eta).double()
+    # The reference form is the spec's formula (or OmniSafe's expression, differentiated).
+    formula = [t.clone().requires_grad_() for t in (ratio0, mean0, log_std0)]
+    kl_ref = gaussian_kl(formula[1], formula[2], mean_old, log_std_old)
+    keep_ref = (kl_ref.detach() <= eta).double()
     adv = (mb.adv_r - (adv_c * nu).sum(-1)) / (1.0 + nu.sum())
-    expected = ((kl_ref - ratio0 * adv / temperature) * keep_ref).mean()
+    if mask == "per_state":
+        expected = ((kl_ref - formula[0] * adv / temperature) * keep_ref).mean()
+    else:
+        terms = (kl_ref[:, None] - formula[0] * adv / temperature) * keep_ref[:, None]
+        assert terms.shape == (b, b)
+        expected = terms.mean()
+    torch.testing.assert_close(torch.autograd.grad(expected, formula), g_theirs)
+    expected, kl_ref = expected.detach(), kl_ref.detach()
 
     assert 0 < float(keep.mean()) < 1  # both masked and kept samples
     torch.testing.assert_close(value, theirs.detach())

@@ -16,6 +16,12 @@ per epoch:
    threshold η; the indicator uses the detached k_t, so states that already moved more than η
    drop out. No ratio clipping.
 
+``focops_mask = omnisafe`` reproduces OmniSafe 0.5.0's loss instead: there k_t has shape
+(B, 1) and r_t Â^F_t shape (B,), so its expression broadcasts to (B, B) and averages to
+mean_t(k_t m_t) − mean_t(m_t) · mean_t(r_t Â^F_t) / λ_T: the mask keeps states out of the KL
+term only, and every state, however far it moved, keeps its advantage term (the original
+FOCOPS code has all three as (B, 1), the per-state loss above).
+
 **DECISION** (§6): OmniSafe's variant — Adam on ν and the (1 + ν)-normalised advantage;
 ``focops_nu_optimizer = sgd`` (with ``nu_lr = 0.01``) and ``focops_adv_norm = false`` give the
 original FOCOPS code's plain ν ← clip(ν + lr(Ĵ_c − b), 0, 2) and Â − νÂ^c. Without a finished
@@ -38,6 +44,9 @@ from acpo_learner.algos.on_policy_config import OnPolicyConfig
 from acpo_learner.config import option
 from acpo_learner.core.networks import gaussian_kl, gaussian_kl_terms
 
+#: ``focops_mask`` values: the per-state indicator, or OmniSafe 0.5.0's (B, B) broadcast.
+MASKS = ("per_state", "omnisafe")
+
 
 @dataclass(frozen=True)
 class FOCOPSConfig(OnPolicyConfig):
@@ -54,6 +63,13 @@ class FOCOPSConfig(OnPolicyConfig):
         choices=Lagrange.OPTIMIZERS,
     )
     focops_adv_norm: bool = option(True, "divide A - nu A_c by (1 + nu) (OmniSafe)")
+    focops_mask: str = option(
+        "per_state",
+        "what the KL mask removes: 'per_state' = a state's whole term (FOCOPS paper and code); "
+        "'omnisafe' = OmniSafe 0.5.0's broadcast loss (KL term per state, advantage term "
+        "scaled by the kept fraction)",
+        choices=MASKS,
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -73,33 +89,47 @@ def focops_loss_and_gradient(
     adv_over_t: torch.Tensor,
     eta: float,
     inv_var_old: torch.Tensor | None = None,
+    mask: str = "per_state",
 ) -> tuple[torch.Tensor, ...]:
     """``1/|B| Σ_t (k_t − r_t Â^F_t / λ_T) · 1[k_t ≤ η]`` and its gradient, written out.
 
     With k_t = KL(π_θ || π_old) of diagonal Gaussians with a state-independent σ and m_t the
     mask: dL/dr_t = −m_t Â^F_t / (λ_T |B|), dL/dμ_t = m_t (μ_t − μ_old,t) / (σ_old² |B|) and
-    dL/dlog σ = (σ²/σ_old² − 1) Σ_t m_t / |B|. ``inv_var_old`` (1/σ_old², the same for every
-    minibatch of an epoch) may be passed in precomputed. Returns ``(loss, k, mask, dL/dr,
-    dL/dμ, dL/dlog σ)``; a test compares them with autograd through
-    :func:`focops_scaled_loss`.
+    dL/dlog σ = (σ²/σ_old² − 1) Σ_t m_t / |B|. With ``mask='omnisafe'`` the advantage term
+    is weighted by the kept fraction m̄ instead of m_t: dL/dr_t = −m̄ Â^F_t / (λ_T |B|).
+    ``inv_var_old`` (1/σ_old², the same for every minibatch of an epoch) may be passed in
+    precomputed. Returns ``(loss, k, mask, dL/dr, dL/dμ, dL/dlog σ)``; a test compares them
+    with autograd through :func:`focops_scaled_loss`.
     """
     kl, diff, inv_var_old, var_ratio = gaussian_kl_terms(
         mean, log_std, mean_old, log_std_old, inv_var_old
     )
     keep = (kl <= eta).to(ratio.dtype)
     w = keep / keep.shape[0]
-    loss = ((kl - ratio * adv_over_t) * w).sum()
-    g_ratio = -w * adv_over_t
+    if mask == "per_state":
+        w_adv = w
+        loss = ((kl - ratio * adv_over_t) * w).sum()
+    else:  # every state's advantage term, weighted by the kept fraction
+        w_adv = keep.mean().expand_as(w) / keep.shape[0]
+        loss = (kl * w).sum() - (ratio * adv_over_t * w_adv).sum()
+    g_ratio = -w_adv * adv_over_t
     g_mean = diff * (w.unsqueeze(-1) * inv_var_old)
     g_log_std = (var_ratio - 1.0) * w.sum()
     return loss, kl, keep, g_ratio, g_mean, g_log_std
 
 
 def focops_actor_loss(
-    mb: Batch, pe: PolicyEval, nu: torch.Tensor, temperature: float, eta: float, adv_norm: bool
+    mb: Batch,
+    pe: PolicyEval,
+    nu: torch.Tensor,
+    temperature: float,
+    eta: float,
+    adv_norm: bool,
+    mask: str = "per_state",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Loss_FOCOPS on a minibatch (§6), differentiable; ``nu (1,)`` is fixed during the loop."""
-    return focops_scaled_loss(mb, pe, focops_advantage(mb, nu, adv_norm) / temperature, eta)
+    adv_over_t = focops_advantage(mb, nu, adv_norm) / temperature
+    return focops_scaled_loss(mb, pe, adv_over_t, eta, mask)
 
 
 def focops_advantage(batch: Batch, nu: torch.Tensor, adv_norm: bool) -> torch.Tensor:
@@ -110,37 +140,52 @@ def focops_advantage(batch: Batch, nu: torch.Tensor, adv_norm: bool) -> torch.Te
 
 
 def focops_scaled_loss(
-    mb: Batch, pe: PolicyEval, adv_over_t: torch.Tensor, eta: float
+    mb: Batch, pe: PolicyEval, adv_over_t: torch.Tensor, eta: float, mask: str = "per_state"
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Loss_FOCOPS given the minibatch's Â^F / λ_T, differentiable (the reference form; the
-    update runs :func:`focops_hand_loss`). The mask uses the detached KL."""
+    update runs :func:`focops_hand_loss`). The mask uses the detached KL; with
+    ``mask='omnisafe'`` it is OmniSafe 0.5.0's broadcast loss in closed form,
+    mean(k m) − mean(m) · mean(r Â^F / λ_T)."""
     kl = gaussian_kl(pe.mean, pe.log_std, mb.mean_old, mb.log_std_old)
     keep = (kl.detach() <= eta).to(pe.ratio.dtype)
-    loss = ((kl - pe.ratio * adv_over_t) * keep).mean()
+    if mask == "per_state":
+        loss = ((kl - pe.ratio * adv_over_t) * keep).mean()
+    else:
+        loss = (kl * keep).mean() - keep.mean() * (pe.ratio * adv_over_t).mean()
     return loss, focops_stats(kl.detach(), keep)
 
 
-def focops_hand_loss(eta: float, inv_var_old: torch.Tensor) -> HandActorLoss:
+def focops_hand_loss(
+    eta: float, inv_var_old: torch.Tensor, mask: str = "per_state"
+) -> HandActorLoss:
     """Loss_FOCOPS with its gradient, for minibatches whose reward-advantage slot holds
     Â^F / λ_T (what the update feeds the PPO loop)."""
 
     def loss(mb: Batch, pe: PolicyEval) -> HandGradient:
         value, kl, keep, g_ratio, g_mean, g_log_std = focops_loss_and_gradient(
-            pe.ratio, pe.mean, pe.log_std, mb.mean_old, mb.log_std_old, mb.adv_r, eta, inv_var_old
+            pe.ratio,
+            pe.mean,
+            pe.log_std,
+            mb.mean_old,
+            mb.log_std_old,
+            mb.adv_r,
+            eta,
+            inv_var_old,
+            mask,
         )
         return value, focops_stats(kl, keep), g_ratio * pe.ratio, g_mean, g_log_std
 
     return HandActorLoss(loss)
 
 
-def focops_policy_loss(eta: float) -> PolicyLoss:
+def focops_policy_loss(eta: float, mask: str = "per_state") -> PolicyLoss:
     """Loss_FOCOPS for minibatches whose reward-advantage slot holds Â^F / λ_T, and its hand
     form (1/σ_old² is recomputed per minibatch from ``mb.log_std_old``: same numbers)."""
 
     def hand(mb: Batch, pe: PolicyEval) -> HandGradient:
-        return focops_hand_loss(eta, torch.exp(-2.0 * mb.log_std_old)).fn(mb, pe)
+        return focops_hand_loss(eta, torch.exp(-2.0 * mb.log_std_old), mask).fn(mb, pe)
 
-    return PolicyLoss(lambda mb, pe: focops_scaled_loss(mb, pe, mb.adv_r, eta), hand)
+    return PolicyLoss(lambda mb, pe: focops_scaled_loss(mb, pe, mb.adv_r, eta, mask), hand)
 
 
 def focops_stats(kl_new_old: torch.Tensor, keep: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -162,7 +207,7 @@ class FOCOPS(Algorithm):
         self.multiplier = Lagrange(
             1, config.nu_init, config.nu_lr, config.focops_nu_optimizer, upper=config.nu_max
         )
-        self.loss = focops_policy_loss(config.focops_eta)
+        self.loss = focops_policy_loss(config.focops_eta, config.focops_mask)
 
     def _update(self) -> dict[str, float]:
         cfg, core = self.config, self.core
