@@ -76,6 +76,7 @@
     nu_max: 2.0
     focops_nu_optimizer: adam
     focops_adv_norm: true
+    focops_mask: per_state
 
 /**/policy_executor:
   ros__parameters:
