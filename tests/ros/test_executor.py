@@ -7,6 +7,7 @@ entities added and removed while spinning, timers, services and clients, corouti
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 
@@ -20,7 +21,12 @@ from std_msgs.msg import Int32
 
 from acpo_msgs_py.executor import LeanExecutor
 
-EXECUTORS = [LeanExecutor, SingleThreadedExecutor]
+#: LeanExecutor as acpo-stack spins it (polling before waits), as a node process does, rclpy's.
+EXECUTORS = [
+    pytest.param(functools.partial(LeanExecutor, poll=True), id="lean-poll"),
+    pytest.param(LeanExecutor, id="lean"),
+    pytest.param(SingleThreadedExecutor, id="rclpy"),
+]
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -341,7 +347,7 @@ def test_lean_executor_polls_the_chain_and_sees_new_entities(ctx, monkeypatch):
         return collect(self, *args)
 
     monkeypatch.setattr(LeanExecutor, "_collect", counting_collect)
-    executor, exchanged, _, a = _endless_ping_pong(ctx, LeanExecutor)
+    executor, exchanged, _, a = _endless_ping_pong(ctx, functools.partial(LeanExecutor, poll=True))
     spin_until(executor, lambda: exchanged[0] >= 50)
     before, turns = waits[0], exchanged[0]
     spin_until(executor, lambda: exchanged[0] >= turns + 400)

@@ -27,13 +27,14 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
   walking every entity after each wait;
 * a **subscription with a plain function** as its callback is taken and called directly, in
   its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler;
-* after a wait, the next turns (at most :data:`POLL_TURNS`) first **poll** those
-  subscriptions: a take that finds a message serves it with no wait at all. In the composed
-  graph the lock-step answer to a callback's message is already in the peer's subscription
-  when the callback returns (DDS delivers within the process), so most turns are a take, not
-  a wait-set round. A poll that finds nothing waits, and polling pauses for 1, 2, 4, ...
-  up to :data:`POLL_BACKOFF` waits as misses follow each other (a process fed only by other
-  processes polls rarely).
+* with ``poll=True`` (what ``acpo-stack`` uses: all nodes in one process), after a wait the
+  next turns (at most :data:`POLL_TURNS`) first **poll** those subscriptions: a take that
+  finds a message serves it with no wait at all. In the composed graph the lock-step answer
+  to a callback's message is already in the peer's subscription when the callback returns
+  (DDS delivers within the process), so most turns are a take, not a wait-set round. A poll
+  that finds nothing waits, and polling pauses for 1, 2, 4, ... up to :data:`POLL_BACKOFF`
+  waits as misses follow each other. A node process (``poll=False``, the default) only
+  waits: its messages come from other processes, where a poll has nothing to find.
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
   callbacks, tasks from ``create_task``) goes through rclpy's own handler path unchanged.
 
@@ -228,8 +229,9 @@ class LeanExecutor(SingleThreadedExecutor):
     when woken (by ``wake()``, a guard condition) with nothing to run, as callers that loop
     on a condition expect."""
 
-    def __init__(self, *, context: Any = None) -> None:
+    def __init__(self, *, context: Any = None, poll: bool = False) -> None:
         super().__init__(context=context)
+        self.poll = poll  # try a take before each wait (module docstring)
         self._plan: _Plan | None = None
         self._recheck = True  # the entities may have changed since the plan was made
         self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
@@ -281,7 +283,7 @@ class LeanExecutor(SingleThreadedExecutor):
             if self._ready:
                 return
         self._served_tasks = False
-        if self._polls_left > 0:
+        if self._polls_left > 0:  # only ever > 0 with poll=True
             self._polls_left -= 1
             if self._poll(nodes):
                 self._poll_backoff = 1
@@ -292,7 +294,7 @@ class LeanExecutor(SingleThreadedExecutor):
         self._collect(nodes, timeout_sec_to_nsec(timeout))
         if self._poll_pause > 0:
             self._poll_pause -= 1
-        else:
+        elif self.poll:
             self._polls_left = POLL_TURNS
         if not self._ready and self._recheck:
             # Woken by a change of entities with nothing to run: what the new plan finds ready
@@ -458,12 +460,14 @@ class _DirectTake:
         return None
 
 
-def make_executor(context: Any = None) -> SingleThreadedExecutor:
-    """The executor the stack's processes spin: :class:`LeanExecutor`, or rclpy's
-    ``SingleThreadedExecutor`` where ``ACPO_EXECUTOR=rclpy`` (a fallback, and the baseline
-    of ``bench/ros_throughput.py --executor rclpy``)."""
+def make_executor(context: Any = None, poll: bool = False) -> SingleThreadedExecutor:
+    """The executor the stack's processes spin: :class:`LeanExecutor` (``poll`` where the
+    lock-step pair shares it), or rclpy's ``SingleThreadedExecutor`` where
+    ``ACPO_EXECUTOR=rclpy`` (a fallback, and the baseline of ``bench/ros_throughput.py
+    --executor rclpy``)."""
     choice = os.environ.get("ACPO_EXECUTOR", "lean").strip().lower()
     if choice not in ("lean", "rclpy"):
         raise ValueError(f"ACPO_EXECUTOR={choice!r}: expected 'lean' or 'rclpy'")
-    cls = SingleThreadedExecutor if choice == "rclpy" else LeanExecutor
-    return cls(context=context)
+    if choice == "rclpy":
+        return SingleThreadedExecutor(context=context)
+    return LeanExecutor(context=context, poll=poll)
