@@ -38,13 +38,13 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
   callbacks, tasks from ``create_task``) goes through rclpy's own handler path unchanged.
 
-All ready entities of one wait are served, in rclpy's order (a poll only ever runs when
-none is left) (per node: timers, subscriptions,
-guard conditions, clients, services; waitables first), before the next wait. Written against
-rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the executor's internal
-hooks (``_wait_for_ready_callbacks``' building blocks), so a new rclpy must pass
-``tests/ros/test_executor.py`` before it is pinned. ``ACPO_EXECUTOR=rclpy`` in the environment
-makes every node and ``acpo-stack`` use rclpy's own executor instead (:func:`make_executor`).
+All ready entities of one wait are served, in rclpy's order (per node: timers, subscriptions,
+guard conditions, clients, services; waitables first), before the next wait or poll.
+Written against rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the
+executor's internal hooks (``_wait_for_ready_callbacks``' building blocks), so a new rclpy
+must pass ``tests/ros/test_executor.py`` before it is pinned. ``ACPO_EXECUTOR=rclpy`` in the
+environment makes every node and ``acpo-stack`` use rclpy's own executor instead
+(:func:`make_executor`).
 """
 
 from __future__ import annotations
@@ -438,7 +438,9 @@ class _DirectTake:
         sub = self.sub
         group = sub.callback_group
         if not group.beginning_execution(sub):
-            return  # its group is busy: the next wait reports it again
+            # Its group is busy: the next wait reports it again. (A poll's ``taken`` message
+            # never gets here: the poll checks ``can_execute`` first, on this one thread.)
+            return
         try:
             msg_info = self.taken
             if msg_info is None:
