@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import argparse
 import array
-import functools
 import os
 import time
-from collections.abc import Callable
-from typing import Any
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(int(time.time()) % 90 + 5))
@@ -30,16 +27,10 @@ from std_msgs.msg import Float32MultiArray
 
 from acpo_msgs_py.executor import LeanExecutor
 
-EXECUTORS = {
-    "lean": functools.partial(LeanExecutor, poll=True),  # acpo-stack's: one process
-    "lean, no poll": LeanExecutor,  # a node process's
-    "rclpy": SingleThreadedExecutor,
-}
+EXECUTORS = {"lean": LeanExecutor, "rclpy": SingleThreadedExecutor}
 
 
-def round_trip_us(
-    executor_class: Callable[..., Any], floats: int, seconds: float, extra_nodes: int
-) -> float:
+def round_trip_us(executor_class: type, floats: int, seconds: float, extra_nodes: int) -> float:
     """Mean microseconds per round trip over ``seconds`` (after a 1 s warm-up)."""
     ctx = Context()
     rclpy.init(context=ctx)

@@ -7,7 +7,6 @@ entities added and removed while spinning, timers, services and clients, corouti
 
 from __future__ import annotations
 
-import functools
 import threading
 import time
 
@@ -21,12 +20,7 @@ from std_msgs.msg import Int32
 
 from acpo_msgs_py.executor import LeanExecutor
 
-#: LeanExecutor as acpo-stack spins it (polling before waits), as a node process does, rclpy's.
-EXECUTORS = [
-    pytest.param(functools.partial(LeanExecutor, poll=True), id="lean-poll"),
-    pytest.param(LeanExecutor, id="lean"),
-    pytest.param(SingleThreadedExecutor, id="rclpy"),
-]
+EXECUTORS = [LeanExecutor, SingleThreadedExecutor]
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -294,68 +288,4 @@ def test_a_long_spin_once_serves_a_request_that_comes_during_it(ctx, executor_cl
     asker.join()
     assert len(served) == 1
     client_executor.shutdown()
-    executor.shutdown()
-
-
-def _endless_ping_pong(ctx, executor_class):
-    """Two nodes that answer each other's message forever (the lock-step rollout's shape) and
-    a third with a 10 ms timer; returns (executor, exchanged counter, ticks, node a)."""
-    a = make_node(ctx, "a", start_parameter_services=False)
-    b = make_node(ctx, "b", start_parameter_services=False)
-    ping = a.create_publisher(Int32, "ping", QOS)
-    pong = b.create_publisher(Int32, "pong", QOS)
-    exchanged = [0]
-
-    def on_ping(msg):
-        exchanged[0] += 1
-        pong.publish(msg)
-
-    b.create_subscription(Int32, "ping", on_ping, QOS)
-    a.create_subscription(Int32, "pong", ping.publish, QOS)
-    ticks: list[float] = []
-    t = make_node(ctx, "t", start_parameter_services=False)
-    t.create_timer(0.01, lambda: ticks.append(time.monotonic()))
-    executor = executor_class(context=ctx[0])
-    for node in (a, b, t):
-        executor.add_node(node)
-    matched(executor, ping)
-    matched(executor, pong)
-    ping.publish(Int32(data=1))
-    return executor, exchanged, ticks, a
-
-
-@pytest.mark.parametrize("executor_class", EXECUTORS)
-def test_a_message_chain_that_never_waits_does_not_starve_timers(ctx, executor_class):
-    """LeanExecutor serves most of the chain's turns by polling (no wait), yet a ready
-    timer gets its turn within POLL_TURNS callbacks: it keeps ticking."""
-    executor, exchanged, ticks, _ = _endless_ping_pong(ctx, executor_class)
-    spin_until(executor, lambda: exchanged[0] >= 20)
-    turns = exchanged[0]
-    spin_until(executor, lambda: len(ticks) >= 10)  # starved timers: 20 s, then a failure
-    assert exchanged[0] > turns  # the chain ran all along
-    executor.shutdown()
-
-
-def test_lean_executor_polls_the_chain_and_sees_new_entities(ctx, monkeypatch):
-    """Most of the chain's turns are polls, not waits; a subscription created during the chain
-    is served, the plan being rebuilt at the next wait."""
-    waits = [0]
-    collect = LeanExecutor._collect
-
-    def counting_collect(self, *args):
-        waits[0] += 1
-        return collect(self, *args)
-
-    monkeypatch.setattr(LeanExecutor, "_collect", counting_collect)
-    executor, exchanged, _, a = _endless_ping_pong(ctx, functools.partial(LeanExecutor, poll=True))
-    spin_until(executor, lambda: exchanged[0] >= 50)
-    before, turns = waits[0], exchanged[0]
-    spin_until(executor, lambda: exchanged[0] >= turns + 400)
-    assert waits[0] - before < 400 / 2  # 800 turns: at most one in POLL_TURNS + 1 waits
-    late: list[int] = []
-    pub = a.create_publisher(Int32, "late", QOS)
-    a.create_subscription(Int32, "late", lambda m: late.append(m.data), QOS)
-    matched(executor, pub)
-    pub.publish(Int32(data=7))
-    spin_until(executor, lambda: late == [7])
     executor.shutdown()

@@ -26,25 +26,16 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
 * what became ready is looked up by handle in a table made with the plan, not found by
   walking every entity after each wait;
 * a **subscription with a plain function** as its callback is taken and called directly, in
-  its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler;
-* with ``poll=True`` (what ``acpo-stack`` uses: all nodes in one process), after a wait the
-  next turns (at most :data:`POLL_TURNS`) first **poll** those subscriptions: a take that
-  finds a message serves it with no wait at all. In the composed graph the lock-step answer
-  to a callback's message is already in the peer's subscription when the callback returns
-  (DDS delivers within the process), so most turns are a take, not a wait-set round. A poll
-  that finds nothing waits, and polling pauses for 1, 2, 4, ... up to :data:`POLL_BACKOFF`
-  waits as misses follow each other. A node process (``poll=False``, the default) only
-  waits: its messages come from other processes, where a poll has nothing to find.
+  its callback group's ``beginning_execution``/``ending_execution`` like rclpy's handler.
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
   callbacks, tasks from ``create_task``) goes through rclpy's own handler path unchanged.
 
 All ready entities of one wait are served, in rclpy's order (per node: timers, subscriptions,
-guard conditions, clients, services; waitables first), before the next wait or poll.
-Written against rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the
-executor's internal hooks (``_wait_for_ready_callbacks``' building blocks), so a new rclpy
-must pass ``tests/ros/test_executor.py`` before it is pinned. ``ACPO_EXECUTOR=rclpy`` in the
-environment makes every node and ``acpo-stack`` use rclpy's own executor instead
-(:func:`make_executor`).
+guard conditions, clients, services; waitables first), before the next wait. Written against
+rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the executor's internal
+hooks (``_wait_for_ready_callbacks``' building blocks), so a new rclpy must pass
+``tests/ros/test_executor.py`` before it is pinned. ``ACPO_EXECUTOR=rclpy`` in the environment
+makes every node and ``acpo-stack`` use rclpy's own executor instead (:func:`make_executor`).
 """
 
 from __future__ import annotations
@@ -77,14 +68,6 @@ _KINDS = ("subscriptions", "timers", "clients", "services", "guards", "waitables
 #: QoS-event handlers): the most they are served late.
 EVENT_PERIOD = 0.1
 EVENT_PERIOD_NS = int(EVENT_PERIOD * 1e9)
-
-#: Turns after a wait that first try to take a message from the direct subscriptions, with no
-#: wait (module docstring): at most this many, so that a ready timer, guard condition or
-#: service waits at most this many callbacks for its turn.
-POLL_TURNS = 16
-#: Most waits without a poll after polls found nothing: the pause doubles with each miss in a
-#: row, from 1 (a process whose messages all come from other processes polls rarely).
-POLL_BACKOFF = 64
 
 
 class _Plan:
@@ -160,8 +143,6 @@ class _Plan:
                 inspect.iscoroutinefunction(sub.callback)
             ):
                 self.direct.add(id(sub))
-        # What a poll tries, in serving order: the direct subscriptions and their nodes.
-        self.direct_subs = [(sub, node) for sub, node in self.subs if id(sub) in self.direct]
         # Ready handle -> (rclpy's serving order, kind, entity, node), per kind of handle:
         # per node timers, subscriptions, guard conditions, clients, services.
         position = {id(node): i for i, node in enumerate(nodes)}
@@ -229,16 +210,12 @@ class LeanExecutor(SingleThreadedExecutor):
     when woken (by ``wake()``, a guard condition) with nothing to run, as callers that loop
     on a condition expect."""
 
-    def __init__(self, *, context: Any = None, poll: bool = False) -> None:
+    def __init__(self, *, context: Any = None) -> None:
         super().__init__(context=context)
-        self.poll = poll  # try a take before each wait (module docstring)
         self._plan: _Plan | None = None
         self._recheck = True  # the entities may have changed since the plan was made
         self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
         self._served_tasks = False
-        self._polls_left = 0  # turns that may still poll before the next wait
-        self._poll_pause = 0  # waits left before polling resumes after a miss
-        self._poll_backoff = 1  # the pause after the next miss (doubles per miss in a row)
         self._takes = {
             "sub": self._take_subscription,
             "timer": self._take_timer,
@@ -283,45 +260,14 @@ class LeanExecutor(SingleThreadedExecutor):
             if self._ready:
                 return
         self._served_tasks = False
-        if self._polls_left > 0:  # only ever > 0 with poll=True
-            self._polls_left -= 1
-            if self._poll(nodes):
-                self._poll_backoff = 1
-                return
-            self._polls_left, self._poll_pause = 0, self._poll_backoff
-            self._poll_backoff = min(2 * self._poll_backoff, POLL_BACKOFF)
         timeout = getattr(timeout_sec, "timeout", timeout_sec)
         self._collect(nodes, timeout_sec_to_nsec(timeout))
-        if self._poll_pause > 0:
-            self._poll_pause -= 1
-        elif self.poll:
-            self._polls_left = POLL_TURNS
         if not self._ready and self._recheck:
             # Woken by a change of entities with nothing to run: what the new plan finds ready
             # now is served in this turn, as rclpy's wait set, built per turn, would.
             self._collect(list(self.get_nodes()), 0)
         if not self._ready:
             raise TimeoutException()
-
-    def _poll(self, nodes: list[Any]) -> bool:
-        """Take the first message waiting in a direct subscription of the current plan, in
-        serving order, and queue its callback; False (nothing taken) if there is none, or if
-        the plan may be stale or a task is in progress (then only a wait decides)."""
-        plan = self._plan
-        if plan is None or self._recheck or self._tasks or plan.nodes != nodes:
-            return False
-        for sub, node in plan.direct_subs:
-            if not sub.callback_group.can_execute(sub):
-                continue
-            try:
-                with sub.handle:
-                    msg_info = sub.handle.take_message(sub.msg_type, sub.raw)
-            except InvalidHandle:
-                continue  # destroyed since the plan was made: the next wait rebuilds it
-            if msg_info is not None:
-                self._ready.append((_DirectTake(sub, msg_info), sub, node))
-                return True
-        return False
 
     def _collect(self, nodes: list[Any], timeout_nsec: int) -> None:
         """Wait on the plan for ``nodes`` (rebuilt if their entities changed); queue what
@@ -424,28 +370,23 @@ class LeanExecutor(SingleThreadedExecutor):
 
 
 class _DirectTake:
-    """Take one message from a subscription (or use ``taken``, one a poll took) and call its
-    (plain) callback, now, in its callback group, with the Task-like
-    ``exception()``/``result()`` the spin loop reads."""
+    """Take one message from a subscription and call its (plain) callback, now, in its
+    callback group, with the Task-like ``exception()``/``result()`` the spin loop reads."""
 
-    __slots__ = ("_error", "sub", "taken")
+    __slots__ = ("_error", "sub")
 
-    def __init__(self, sub: Any, taken: Any = None) -> None:
-        self.sub, self.taken = sub, taken
+    def __init__(self, sub: Any) -> None:
+        self.sub = sub
         self._error: BaseException | None = None
 
     def __call__(self) -> None:
         sub = self.sub
         group = sub.callback_group
         if not group.beginning_execution(sub):
-            # Its group is busy: the next wait reports it again. (A poll's ``taken`` message
-            # never gets here: the poll checks ``can_execute`` first, on this one thread.)
-            return
+            return  # its group is busy: the next wait reports it again
         try:
-            msg_info = self.taken
-            if msg_info is None:
-                with sub.handle:
-                    msg_info = sub.handle.take_message(sub.msg_type, sub.raw)
+            with sub.handle:
+                msg_info = sub.handle.take_message(sub.msg_type, sub.raw)
             if msg_info is not None:
                 sub.callback(msg_info[0])
         except InvalidHandle:
@@ -462,14 +403,12 @@ class _DirectTake:
         return None
 
 
-def make_executor(context: Any = None, poll: bool = False) -> SingleThreadedExecutor:
-    """The executor the stack's processes spin: :class:`LeanExecutor` (``poll`` where the
-    lock-step pair shares it), or rclpy's ``SingleThreadedExecutor`` where
-    ``ACPO_EXECUTOR=rclpy`` (a fallback, and the baseline of ``bench/ros_throughput.py
-    --executor rclpy``)."""
+def make_executor(context: Any = None) -> SingleThreadedExecutor:
+    """The executor the stack's processes spin: :class:`LeanExecutor`, or rclpy's
+    ``SingleThreadedExecutor`` where ``ACPO_EXECUTOR=rclpy`` (a fallback, and the baseline
+    of ``bench/ros_throughput.py --executor rclpy``)."""
     choice = os.environ.get("ACPO_EXECUTOR", "lean").strip().lower()
     if choice not in ("lean", "rclpy"):
         raise ValueError(f"ACPO_EXECUTOR={choice!r}: expected 'lean' or 'rclpy'")
-    if choice == "rclpy":
-        return SingleThreadedExecutor(context=context)
-    return LeanExecutor(context=context, poll=poll)
+    cls = SingleThreadedExecutor if choice == "rclpy" else LeanExecutor
+    return cls(context=context)

@@ -90,9 +90,6 @@ def announcement(msg: Any) -> Announcement:
 #: Who may publish on the sim's subscriptions (in their order): one each.
 ROLES = ("executor", "learner")
 
-#: Seconds between two looks at whether sim/reward and sim/cost have readers.
-INSPECTION_RECHECK = 0.1
-
 
 class SimNode(LifecycleNode):
     def __init__(self, name: str = "sim_node", **kwargs: Any) -> None:
@@ -116,8 +113,6 @@ class SimNode(LifecycleNode):
             self._last_chunk: Any = None  # the epoch's last chunk, re-sent while waiting
             self.mismatch = ""  # the settings disagreement that stops this sim, if any
             self._last_publish = 0.0
-            self._readers_due = 0.0  # when to ask again whether the inspection topics are read
-            self._readers = (False, False)  # sim/reward, sim/cost have a reader
             self._watch = Watchdog(self.options.peer_timeout, time.monotonic())
             self._last_status = 0.0
             self._crowd = ""  # the last second-publisher report
@@ -150,7 +145,6 @@ class SimNode(LifecycleNode):
             self._pubs[key] = self.create_lifecycle_publisher(
                 msg_type, TOPICS[key].name, qos_for(key), **events
             )
-        self._readers_due = 0.0  # new publishers: ask for their readers at the first step
         self._status_pub = self.create_publisher(
             codec.message_class(TOPICS["diagnostics"].msg_type),
             TOPICS["diagnostics"].name,
@@ -412,23 +406,14 @@ class SimNode(LifecycleNode):
         if self.options.inspection:
             # Encoded and published only while a reader is matched: these topics are volatile,
             # so DDS would deliver the message to no one else (the lock-step rollout runs ~20 %
-            # faster without them; bench/RESULTS.md). The matched counts are asked for at
-            # most every INSPECTION_RECHECK s: a reader that joins misses that much at most.
-            now = time.monotonic()
-            if now >= self._readers_due:
-                self._readers_due = now + INSPECTION_RECHECK
-                self._readers = tuple(
-                    self._pubs[t].get_subscription_count() > 0 for t in ("reward", "cost")
-                )
-            reward_readers, cost_readers = self._readers
-            if reward_readers:
-                self._pubs["reward"].publish(
+            # faster without them; bench/RESULTS.md).
+            reward_pub, cost_pub = self._pubs["reward"], self._pubs["cost"]
+            if reward_pub.get_subscription_count():
+                reward_pub.publish(
                     codec.encode_reward(out.reward, out.seq, version, sim_id, **ids)
                 )
-            if cost_readers:
-                self._pubs["cost"].publish(
-                    codec.encode_cost(out.cost, out.seq, version, sim_id, **ids)
-                )
+            if cost_pub.get_subscription_count():
+                cost_pub.publish(codec.encode_cost(out.cost, out.seq, version, sim_id, **ids))
         if out.chunk is not None:
             c = out.chunk
             self._last_chunk = chunk_msg = codec.encode_transitions(

@@ -120,9 +120,7 @@ def run_stack(
     nodes = [learner]
     recorder = None
     executor = (
-        make_executor(context, poll=True)
-        if executor_class is None
-        else executor_class(context=context)
+        make_executor(context) if executor_class is None else executor_class(context=context)
     )
     try:
         if record is not None and learner.session is not None:
