@@ -60,20 +60,36 @@ OMNISAFE_NAME = {
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
-def ours_overrides(items: list[str], algo: str) -> dict:
-    """``--set KEY=VALUE`` items as typed config values for ``algo`` (bench/learning.py's
-    rules: a key ``algo``'s config does not have is left to the other algorithms, and one no
-    selected algorithm has is an error)."""
-    if not items:
-        return {}
+def _learning():
+    """bench/learning.py, for its ``--set`` rules (imported only when ``--set`` is given)."""
     if str(HERE) not in sys.path:
         sys.path.insert(0, str(HERE))
-    from learning import filter_overrides, parse_set
+    import learning
 
-    per_algo, run = filter_overrides(parse_set(items), [algo])
+    return learning
+
+
+def ours_overrides(items: list[str], algo: str) -> dict:
+    """``--set KEY=VALUE`` items as typed config values for ``algo`` (bench/learning.py's
+    rules: a key no selected algorithm has is an error; so are run settings)."""
+    if not items:
+        return {}
+    learning = _learning()
+    per_algo, run = learning.filter_overrides(learning.parse_set(items), [algo])
     if run:
         raise ValueError(f"--set {', '.join(run)}: run settings are not set in this bench")
     return per_algo[algo]
+
+
+def items_for(items: list[str], algo: str) -> list[str]:
+    """The ``--set`` items whose key ``algo``'s config has (what its child run is given)."""
+    if not items:
+        return []
+    from acpo_learner.algos import get_algorithm
+
+    learning = _learning()
+    fields = learning.field_types(get_algorithm(algo).config_class)
+    return [f"{k}={v}" for k, v in learning.parse_set(items).items() if k in fields]
 
 
 def train_ours(
@@ -149,7 +165,7 @@ def omnisafe_cmd(args, algo: str, task: str) -> list[str]:
 def ours_cmd(args, algo: str, task: str) -> list[str]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", algo, task]
     cmd += ["--epochs", str(args.epochs), "--steps-per-epoch", str(args.steps_per_epoch)]
-    for item in args.set:
+    for item in items_for(args.set, algo):
         cmd += ["--set", item]
     return cmd + (["--no-kl-stop"] if args.no_kl_stop else [])
 
@@ -224,12 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"no OmniSafe counterpart for {unknown}; choose from {list(OMNISAFE_NAME)}")
     if args.set:
-        if str(HERE) not in sys.path:
-            sys.path.insert(0, str(HERE))
-        from learning import filter_overrides, parse_set
-
-        try:  # the same rules the children apply, checked before the first run
-            filter_overrides(parse_set(args.set), args.algos)
+        learning = _learning()
+        try:  # bench/learning.py's rules over the selected algorithms, before the first run
+            learning.filter_overrides(learning.parse_set(args.set), args.algos)
         except ValueError as error:
             parser.error(str(error))
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")

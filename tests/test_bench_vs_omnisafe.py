@@ -43,3 +43,13 @@ def test_child_command_carries_the_set_values(vs):
     )
     cmd = vs.ours_cmd(args, "focops", "SafetyPointGoal1-v0")
     assert cmd[cmd.index("--set") + 1] == "focops_mask=omnisafe"
+
+
+def test_a_child_gets_only_the_set_values_its_algorithm_has(vs):
+    """``--algos focops cpo --set focops_mask=omnisafe``: CPO's child must not be given a key
+    its config lacks (it would refuse it and fail the whole benchmark)."""
+    args = vs.argparse.Namespace(
+        epochs=2, steps_per_epoch=20_000, no_kl_stop=False, set=["focops_mask=omnisafe"]
+    )
+    assert "--set" not in vs.ours_cmd(args, "cpo", "SafetyPointGoal1-v0")
+    assert vs.items_for(["focops_mask=omnisafe", "gamma=0.9"], "cpo") == ["gamma=0.9"]
