@@ -208,6 +208,11 @@ def run_state(run_dir: Path, target_epoch: int) -> str:
     return "fresh"
 
 
+def holds_no_run(run_dir: Path) -> bool:
+    """Neither metrics nor a checkpoint: nothing has trained in ``run_dir``."""
+    return not Path(run_dir, "metrics.jsonl").exists() and checkpoint_epoch(run_dir) is None
+
+
 def config_mismatch(run_dir: Path, expected: dict[str, Any]) -> list[str]:
     """Algorithm-config fields in which ``run.json`` differs from ``expected``."""
     path = Path(run_dir) / "run.json"
@@ -525,6 +530,11 @@ def make_plans(args, per_algo: dict[str, dict[str, Any]], run_over: dict[str, An
                     # a records tree: a run still training elsewhere reports from its parked
                     # copy (with --include-partial; it is not finished)
                     run_dir = parked if parked.joinpath("metrics.jsonl").exists() else run_dir
+                elif not args.report_only and holds_no_run(run_dir):
+                    # a fresh clone: a run finished on another machine is its record
+                    record = seed_dir(args.results, task, algo, seed) if args.results else None
+                    if record is not None and run_state(record, target) == "done":
+                        run_dir = record
                 plans.append(Plan(task, algo, seed, run_dir, target, flags, limit))
     return plans
 

@@ -368,6 +368,18 @@ def test_results_records_redraw_the_table(bench, tmp_path, capsys):
     assert table_rows(text)["ppo_lag"][:6] == table_runs["ppo_lag"][:6]
     assert table_rows(text)["ppo_lag"][5] != "—"  # the evaluation was found without checkpoints
     assert "| Reward |" in text and "| Cost (<25) |" in text
+    # A fresh clone on another machine (an empty --out) takes a finished record as done:
+    # the campaign trains nothing again and reports the same row from the record.
+    capsys.readouterr()
+    elsewhere = tmp_path / "elsewhere"
+    assert (
+        bench.main([*common, "--jobs", "1", "--out", str(elsewhere), "--results", str(results)])
+        == 0
+    )
+    assert "1 already done, 0 to train" in capsys.readouterr().out
+    assert not (elsewhere / "SafetyToyBudget-v0" / "ppo_lag").exists()
+    rows = table_rows((elsewhere / "SafetyToyBudget-v0" / "results.md").read_text())
+    assert rows["ppo_lag"][:6] == table_rows(text)["ppo_lag"][:6]
 
 
 PARK_ARGS = [
