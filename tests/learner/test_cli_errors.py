@@ -242,9 +242,9 @@ def test_a_signal_ends_acpo_train_with_a_checkpoint(tmp_path, sig, ignore_sigint
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, output[-2000:]
-    assert "interrupted; the last completed epoch is checkpointed" in output
     assert "Traceback" not in output
     epochs = [r["epoch"] for r in read_metrics(run_dir)]
+    assert f"interrupted; the last completed epoch, {epochs[-1]}, is checkpointed" in output
     latest = json.loads((run_dir / "checkpoints" / "latest.json").read_text())
     assert latest["epoch"] == epochs[-1] == len(epochs) >= 2
     state, _ = checkpoint.load(run_dir / "checkpoints" / latest["path"])
@@ -254,3 +254,16 @@ def test_a_signal_ends_acpo_train_with_a_checkpoint(tmp_path, sig, ignore_sigint
     assert os.path.exists(run_dir / LOCK_FILE)
     with open(run_dir / LOCK_FILE) as f:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_an_interruption_says_what_is_left_to_resume(tmp_path, capsys):
+    from acpo_learner.cli import errors
+
+    run_dir = tmp_path / "run"
+    assert errors.interrupted("acpo-train", str(run_dir)) == errors.INTERRUPTED
+    assert f"no epoch completed, so {run_dir} holds nothing to resume" in capsys.readouterr().err
+    checkpoint.save(run_dir / "checkpoints" / "epoch_000003", {}, {"epoch": 3})
+    assert errors.interrupted("acpo-train", str(run_dir)) == errors.INTERRUPTED
+    err = capsys.readouterr().err
+    assert "acpo-train: interrupted; the last completed epoch, 3, is checkpointed in" in err
+    assert "--resume true" in err

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -32,6 +33,7 @@ from acpo_learner.runner import (
     load_algorithm,
     read_metrics,
     resume_differences,
+    rollout_epoch,
     signals_deferred,
     strip_timing,
     train,
@@ -473,3 +475,78 @@ def test_ctrl_c_during_a_checkpoint_write_lets_it_finish(tmp_path, monkeypatch):
         session.close()
     state, _ = checkpoint.load(tmp_path / "run" / "checkpoints" / "epoch_000000")
     assert state["core"]["epoch"] == 0
+
+
+class Interrupted(Exception):
+    pass
+
+
+@pytest.mark.parametrize("where", ["rollout", "update", "before the record"])
+def test_a_stop_anywhere_in_an_epoch_checkpoints_the_last_recorded_one(tmp_path, where):
+    """With checkpoint_every > 1, close() writes the last epoch whose record is in
+    metrics.jsonl, as it was at its end: not the state of a stop in the middle of the next
+    epoch's rollout (its env steps and episodes), of its update (its half-trained networks),
+    or between the update and its record (no checkpoint at all). A resume from it gives the
+    metrics of a run that never stopped."""
+    from safe_sim_bridge.vector import VectorEnv
+
+    whole, _ = configs(tmp_path / "whole")
+    _, algo = configs(None)
+    uninterrupted = [strip_timing(r) for r in train(whole, algo)]
+    run, _ = configs(tmp_path / "run", checkpoint_every=100)
+    env = VectorEnv(run.task, run.num_envs, seed=run.seed, clip_actions=run.clip_actions)
+    session = TrainingSession(run, algo, TOY_SPEC)
+    try:
+        for _ in range(2):
+            rollout_epoch(session.algo, env)
+            session.end_epoch(session.update())
+        with pytest.raises(Interrupted):
+            if where == "rollout":
+
+                def stop(steps):
+                    if steps >= 100:
+                        raise Interrupted
+
+                rollout_epoch(session.algo, env, stop)
+            rollout_epoch(session.algo, env)
+            if where == "update":
+                core = session.algo.core
+
+                def stop_before_the_epoch_ends(context):
+                    del context
+                    raise Interrupted  # the networks are trained, the epoch is not done
+
+                core.finish_epoch = stop_before_the_epoch_ends
+            session.update()
+            raise Interrupted  # a signal before end_epoch() wrote the record
+    finally:
+        session.close()
+        env.close()
+    assert [r["epoch"] for r in read_metrics(run.run_dir)] == [1, 2]
+    assert json.loads((tmp_path / "run" / "checkpoints" / "latest.json").read_text())["epoch"] == 2
+    state, _ = checkpoint.load(tmp_path / "run" / "checkpoints" / "epoch_000002")
+    reference, _ = checkpoint.load(tmp_path / "whole" / "checkpoints" / "epoch_000002")
+    assert state["core"]["env_steps"] == reference["core"]["env_steps"] == 400
+    assert_same_state(state, reference)
+    resumed = train(RunConfig(**{**run.__dict__, "resume": True}), algo)
+    recorded = [strip_timing(r) for r in read_metrics(run.run_dir)]
+    assert [r["epoch"] for r in resumed] == [3, 4]
+    assert recorded == uninterrupted
+
+
+def assert_same_state(a, b, where="state"):
+    assert type(a) is type(b), where
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_same_state(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_state(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    else:
+        assert a == b, where

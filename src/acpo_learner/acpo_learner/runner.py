@@ -24,6 +24,7 @@ and algorithm hyperparameters (:data:`RESUME_MAY_CHANGE` lists what may change).
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import fcntl
 import json
@@ -235,11 +236,13 @@ def checkpoint_metadata(run: RunConfig, algo: Algorithm, spec: Any) -> dict[str,
     }
 
 
-def save_checkpoint(run_dir: Path, algo: Algorithm, metadata: dict, keep: int) -> Path:
+def save_checkpoint(run_dir: Path, epoch: int, state: dict, metadata: dict, keep: int) -> Path:
+    """Write ``state`` (the algorithm's at the end of ``epoch``) as the newest checkpoint and
+    keep the ``keep`` newest."""
     ckpt_root = run_dir / "checkpoints"
-    name = f"epoch_{algo.epoch:06d}"
-    path = checkpoint.save(ckpt_root / name, algo.state_dict(), metadata)
-    checkpoint.write_json_atomic(ckpt_root / "latest.json", {"epoch": algo.epoch, "path": name})
+    name = f"epoch_{epoch:06d}"
+    path = checkpoint.save(ckpt_root / name, state, metadata)
+    checkpoint.write_json_atomic(ckpt_root / "latest.json", {"epoch": epoch, "path": name})
     for stale in checkpoint_dirs(run_dir)[keep:]:
         shutil.rmtree(stale, ignore_errors=True)
     return path
@@ -467,7 +470,11 @@ class TrainingSession:
     they write the same files the same way.
 
     ``close()`` writes a final checkpoint if the last completed epoch is not on disk yet (e.g.
-    after Ctrl-C with ``checkpoint_every > 1``); never one from the middle of an update.
+    after Ctrl-C with ``checkpoint_every > 1``). It writes that epoch's state as it was when its
+    record went to ``metrics.jsonl``, kept in memory until then: whatever the algorithm was
+    doing when the run stopped (a rollout, an update, the record half written), the final
+    checkpoint is the state of the last recorded epoch, and a resume from it continues as if
+    the run had never stopped.
     """
 
     def __init__(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
@@ -491,6 +498,8 @@ class TrainingSession:
         self.saved_epoch = self.algo.epoch
         self.written_epoch = self.algo.epoch  # the last epoch whose record is in metrics.jsonl
         self.updating = False
+        # The last recorded epoch's state and checkpoint metadata, while it is not on disk.
+        self._unsaved: tuple[dict[str, Any], dict[str, Any]] | None = None
 
     def _open(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
         clean_run_dir(self.run_dir)
@@ -566,27 +575,44 @@ class TrainingSession:
         return {"epoch": self.algo.epoch, **stats}
 
     def end_epoch(self, record: dict[str, Any]) -> None:
-        """Write the (completed) record and, when due, a checkpoint."""
-        self.writer.write(record)
-        self.written_epoch = self.algo.epoch
-        if self.algo.epoch % self.run.checkpoint_every == 0 or self.done:
-            self.save()
+        """Write the (completed) record and, when due, a checkpoint; else keep this epoch's
+        state in memory for :meth:`save_recorded`."""
+        state, meta = self.algo.state_dict(), checkpoint_metadata(self.run, self.algo, self.spec)
+        due = self.algo.epoch % self.run.checkpoint_every == 0 or self.done
+        # A copy unless it is written at once: the algorithm's tensors change from here on.
+        unsaved = (state if due else copy.deepcopy(state), meta)
+        with signals_deferred():  # the record and its state, together
+            self.writer.write(record)
+            self.written_epoch, self._unsaved = self.algo.epoch, unsaved
+            if due:
+                self._save(*unsaved)
 
     def save(self) -> Path:
-        meta = checkpoint_metadata(self.run, self.algo, self.spec)
+        """Checkpoint the algorithm's state now (call it at an epoch boundary)."""
+        return self._save(
+            self.algo.state_dict(), checkpoint_metadata(self.run, self.algo, self.spec)
+        )
+
+    def _save(self, state: dict[str, Any], meta: dict[str, Any]) -> Path:
+        epoch = int(meta["epoch"])
         with signals_deferred():
-            path = save_checkpoint(self.run_dir, self.algo, meta, self.run.keep_checkpoints)
-        self.saved_epoch = self.algo.epoch
+            path = save_checkpoint(self.run_dir, epoch, state, meta, self.run.keep_checkpoints)
+            self.saved_epoch, self._unsaved = epoch, None
         return path
+
+    def save_recorded(self) -> Path | None:
+        """Checkpoint the last epoch whose record is in ``metrics.jsonl``, if it is not on
+        disk yet: its state as it was at its end, not the algorithm's now (which may be in the
+        middle of the next epoch's rollout or update). Returns the checkpoint, or None."""
+        unsaved = self._unsaved
+        if unsaved is None or int(unsaved[1]["epoch"]) <= self.saved_epoch:
+            return None
+        return self._save(*unsaved)
 
     def close(self) -> None:
         """Final checkpoint (if due), close the files, release the run directory's lock."""
         try:
-            # Only an epoch whose record was written: a signal between update() and
-            # end_epoch() must not leave a checkpoint ahead of metrics.jsonl (resume redoes it).
-            written = self.algo.epoch == self.written_epoch
-            if not self.updating and written and self.algo.epoch > self.saved_epoch:
-                self.save()
+            self.save_recorded()
         finally:
             try:
                 self.writer.close()

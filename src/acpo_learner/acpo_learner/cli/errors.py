@@ -94,6 +94,23 @@ def report(prog: str, error: BaseException | str, status: int) -> int:
     return status
 
 
+def interrupted(prog: str, run_dir: str) -> int:
+    """Say on stderr what an interrupted run left to continue from (its newest checkpoint,
+    which is its last completed epoch, or nothing); return :data:`INTERRUPTED`."""
+    from acpo_learner.runner import checkpoint_epoch, latest_checkpoint
+
+    newest = latest_checkpoint(run_dir)
+    if newest is None:
+        text = f"no epoch completed, so {run_dir} holds nothing to resume (start it again)"
+    else:
+        text = (
+            f"the last completed epoch, {checkpoint_epoch(newest)}, is checkpointed in "
+            f"{run_dir}/checkpoints (continue with --resume true)"
+        )
+    print(f"\n{prog}: interrupted; {text}", file=sys.stderr)
+    return INTERRUPTED
+
+
 class _Formatter(logging.Formatter):
     def __init__(self, prog: str) -> None:
         super().__init__()

@@ -97,12 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             records = train(run, algo_config)
         except KeyboardInterrupt:
-            print(
-                f"\n{prog}: interrupted; the last completed epoch is checkpointed in "
-                f"{run.run_dir}/checkpoints (continue with --resume true)",
-                file=sys.stderr,
-            )
-            return errors.INTERRUPTED
+            return errors.interrupted(prog, run.run_dir)
         except Exception as error:
             status = errors.exit_status(error)
             if status is None:

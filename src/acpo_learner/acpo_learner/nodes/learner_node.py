@@ -213,8 +213,7 @@ class LearnerNode(LifecycleNode):
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.active = False
-        if not self.session.updating and self.session.algo.epoch > self.session.saved_epoch:
-            self.session.save()
+        self.session.save_recorded()
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -214,14 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         rclpy.try_shutdown()
     if stop.requested:
-        print(
-            "\nacpo-stack: interrupted; the last completed epoch is checkpointed in "
-            f"{run.run_dir}/checkpoints (continue with --resume true)",
-            file=sys.stderr,
-        )
+        from acpo_learner.cli import errors
+
+        status = errors.interrupted("acpo-stack", run.run_dir)
         if bag is not None:
             print(f"acpo-stack: the recording is finalised in {bag}", file=sys.stderr)
-        return 130
+        return status
     if records:
         train_cli.print_summary(records[-1], run.run_dir)
     if bag is not None:
