@@ -395,3 +395,35 @@ def test_hopper_walker_reward_terms(robot: str, make_env: MakeEnv) -> None:
         assert total == pytest.approx(reward, rel=1e-12, abs=1e-12), f"step {t}"
         if terminated:
             env.reset()
+
+
+def test_building_an_env_prints_and_logs_no_known_model_warning(tmp_path, monkeypatch, capfd):
+    """gymnasium's half_cheetah.xml sets ``settotalmass``, which MuJoCo 4 deprecates: without
+    a handler every env built would print the warning and append it to MUJOCO_LOG.TXT in the
+    working directory."""
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    for task_id in ("SafetyHalfCheetahVelocity-v1", "SafetySwimmerVelocity-v1"):
+        gymnasium.make(task_id).close()
+    out, err = capfd.readouterr()
+    assert "settotalmass" not in out + err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is None  # restored
+
+
+def test_other_mujoco_warnings_still_reach_the_previous_handler():
+    import mujoco
+
+    heard: list[str] = []
+    mujoco.set_mju_user_warning(heard.append)
+    try:
+        with velocity.known_model_warnings_silenced():
+            handler = mujoco.get_mju_user_warning()
+            handler("compiler attribute 'settotalmass' is deprecated and will be removed")
+            handler("Nan, Inf or huge value in QACC at DOF 0")
+        assert heard == ["Nan, Inf or huge value in QACC at DOF 0"]
+        mujoco.get_mju_user_warning()("after")  # the previous handler is back
+        assert heard[-1] == "after"
+    finally:
+        mujoco.set_mju_user_warning(None)

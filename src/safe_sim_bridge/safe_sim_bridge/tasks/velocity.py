@@ -29,6 +29,9 @@ checks it against gymnasium's ``HalfCheetah-v4`` bit for bit.
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from typing import Any
 
 import mujoco
@@ -55,6 +58,35 @@ PLANAR_SPEED = frozenset({"Ant", "Humanoid"})
 
 EPISODE_STEPS = 1000
 
+LOGGER = logging.getLogger("safe_sim_bridge")
+
+#: MuJoCo compiler warnings about gymnasium's model files that say nothing about the physics:
+#: MuJoCo 4 deprecates the ``settotalmass`` attribute of ``half_cheetah.xml`` (it still scales
+#: the masses the same way). Without a handler MuJoCo prints each on stdout and appends it to
+#: ``MUJOCO_LOG.TXT`` in the working directory, once per env built.
+KNOWN_MODEL_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+@contextlib.contextmanager
+def known_model_warnings_silenced() -> Iterator[None]:
+    """While a model loads: drop :data:`KNOWN_MODEL_WARNINGS`, hand any other MuJoCo warning
+    to the handler installed before (else log it), and restore that handler afterwards."""
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if any(known in message for known in KNOWN_MODEL_WARNINGS):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            LOGGER.warning("MuJoCo: %s", message)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
 
 class _SafeVelocityMixin:
     """Adds the speed cost to a gymnasium v4 locomotion env (used with one v4 base class).
@@ -66,6 +98,10 @@ class _SafeVelocityMixin:
     robot: str
     reward_term_keys: tuple[str, ...]
     cost_names: tuple[str, ...] = ("speed",)
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        with known_model_warnings_silenced():
+            super().__init__(*args, **kwargs)
 
     @property
     def velocity_threshold(self) -> float:
