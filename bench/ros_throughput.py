@@ -17,7 +17,8 @@ repeats the whole sequence R times (each ratio against the same repetition's off
 
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
-steps/s, and the ratio to the offline runner. Usage::
+steps/s, an epoch's seconds split into its rollout, the algorithm's update and the rest (in
+the graph: the epoch's hand-over to the learner), and the ratio to the offline runner. Usage::
 
     python bench/ros_throughput.py --task SafetyHalfCheetahVelocity-v1 --num-envs 8 --epochs 3
 """
@@ -56,6 +57,8 @@ def summarize(records: list[dict]) -> dict[str, float]:
         "fps": float(np.mean([r["time/fps"] for r in timed])),
         "rollout_fps": float(np.mean([r["time/rollout_fps"] for r in timed])),
         "epoch_s": float(np.mean([r["time/epoch"] for r in timed])),
+        "rollout_s": float(np.mean([r["time/rollout"] for r in timed])),
+        "update_s": float(np.mean([r["time/update"] for r in timed])),
     }
 
 
@@ -168,18 +171,23 @@ def main() -> None:
         shutil.rmtree(run_dir, ignore_errors=True)
     # Ratios per repetition (each against the offline run of the same repetition).
     base = results.get("offline")
-    print("| mode | training steps/s (each rep) | rollout steps/s | ratio to offline (each rep) "
-          "| mean ratio |")  # fmt: skip
-    print("|---|---|---|---|---|")
+    print("| mode | training steps/s (each rep) | rollout steps/s "
+          "| s per epoch: rollout + update + rest | ratio to offline (each rep) | mean ratio |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for mode, reps in results.items():
         fps = ", ".join(f"{r['fps']:.0f}" for r in reps)
         rollout = ", ".join(f"{r['rollout_fps']:.0f}" for r in reps)
+        parts = ", ".join(
+            f"{r['rollout_s']:.2f} + {r['update_s']:.2f} + "
+            f"{r['epoch_s'] - r['rollout_s'] - r['update_s']:.2f}"
+            for r in reps
+        )
         if base:
             ratios = [r["fps"] / b["fps"] for r, b in zip(reps, base, strict=True)]
             each, mean = ", ".join(f"{x:.2f}" for x in ratios), f"{np.mean(ratios):.2f}"
         else:
             each = mean = "-"
-        print(f"| {mode} | {fps} | {rollout} | {each} | {mean} |")
+        print(f"| {mode} | {fps} | {rollout} | {parts} | {each} | {mean} |")
 
 
 if __name__ == "__main__":
