@@ -213,12 +213,16 @@ def holds_no_run(run_dir: Path) -> bool:
     return not Path(run_dir, "metrics.jsonl").exists() and checkpoint_epoch(run_dir) is None
 
 
-def config_mismatch(run_dir: Path, expected: dict[str, Any]) -> list[str]:
-    """Algorithm-config fields in which ``run.json`` differs from ``expected``."""
+def config_mismatch(
+    run_dir: Path, expected: dict[str, Any], defaults: dict[str, Any] | None = None
+) -> list[str]:
+    """Algorithm-config fields in which ``run.json`` differs from ``expected``. A field that
+    ``run.json`` lacks (an option added after the run) counts as its value in ``defaults``:
+    the run had the behaviour the option's default keeps."""
     path = Path(run_dir) / "run.json"
     if not path.exists():
         return []
-    stored = json.loads(path.read_text()).get("algorithm_config", {})
+    stored = {**(defaults or {}), **json.loads(path.read_text()).get("algorithm_config", {})}
     return sorted(k for k in set(stored) | set(expected) if stored.get(k) != expected.get(k))
 
 
@@ -1116,7 +1120,8 @@ def main(argv: list[str] | None = None) -> int:
             restore_run(plan, args)
             expected = config_lib.to_dict(configs[plan.algo])
             state = run_state(plan.run_dir, plan.target_epoch)
-            diff = config_mismatch(plan.run_dir, expected) if state != "fresh" else []
+            defaults = config_lib.to_dict(get_algorithm(plan.algo).config_class())
+            diff = config_mismatch(plan.run_dir, expected, defaults) if state != "fresh" else []
             if diff:
                 print(
                     f"learning: warning: {plan.run_dir} was trained with other {', '.join(diff)} "

@@ -172,7 +172,8 @@ def main() -> None:
     # Ratios per repetition (each against the offline run of the same repetition).
     base = results.get("offline")
     print("| mode | training steps/s (each rep) | rollout steps/s "
-          "| s per epoch: rollout + update + rest | ratio to offline (each rep) | mean ratio |")  # fmt: skip
+          "| s per epoch: rollout + update + rest "
+          "| ratio to offline (each rep) | mean ratio |")  # fmt: skip
     print("|---|---|---|---|---|---|")
     for mode, reps in results.items():
         fps = ", ".join(f"{r['fps']:.0f}" for r in reps)

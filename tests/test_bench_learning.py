@@ -101,6 +101,19 @@ def test_run_state_done_resume_fresh(bench, tmp_path):
     assert bench.run_state(done_no_ckpt, target) == "done"
 
 
+def test_an_option_added_after_a_run_counts_as_its_default(bench, tmp_path):
+    write_run(tmp_path, [record(1, 1.0, 0.0)], cost_limit=(25.0,))  # its config lacks the mask
+    expected = {"cost_limit": [25.0], "focops_mask": "per_state"}
+    defaults = {"cost_limit": [25.0], "focops_mask": "per_state"}
+    assert bench.config_mismatch(tmp_path, expected, defaults) == []
+    assert bench.config_mismatch(tmp_path, expected) == ["focops_mask"]  # no defaults known
+    other = {**expected, "focops_mask": "omnisafe"}  # the old run had the default
+    assert bench.config_mismatch(tmp_path, other, defaults) == ["focops_mask"]
+    assert bench.config_mismatch(tmp_path, {**expected, "cost_limit": [10.0]}, defaults) == [
+        "cost_limit"
+    ]
+
+
 def test_torn_metrics_line_is_skipped(bench, tmp_path):
     write_run(tmp_path, [record(1, 1.0, 0.0)])
     with open(tmp_path / "metrics.jsonl", "a") as f:
