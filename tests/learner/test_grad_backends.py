@@ -43,10 +43,9 @@ def _train(name: str, backend: str, epochs: int = 2, steps: int = 256, **overrid
     config = cls.config_class(
         steps_per_epoch=steps,  # 256: 4 full minibatches of 64, two compiled calls of 2
         total_steps=steps * epochs,
-        update_iters=2,
         grad_backend=backend,
         cost_limit=(1.0,),  # the constraint binds from the first epoch
-        **overrides,
+        **{"update_iters": 2, **overrides},
     )
     algo = cls(config, env.obs_dim, env.act_dim, NUM_ENVS, env.num_costs, seed=5)
     records = []
@@ -233,7 +232,8 @@ print("dynamo imported:", "torch._dynamo" in sys.modules)
 
 def test_the_hand_backend_never_imports_the_compiler():
     """torch._dynamo (and sympy, inductor, ...) costs ~120 MB of resident memory; an update
-    without a compiled step must not import it (``torch.compiler.set_stance`` does)."""
+    without a compiled step must not import it (``torch.compiler.set_stance``, which an
+    earlier build entered around every pass, does)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -243,3 +243,26 @@ def test_the_hand_backend_never_imports_the_compiler():
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
     )
     assert "dynamo imported: False" in done.stdout, done.stderr[-2000:]
+
+
+def test_python_signal_handlers_may_run_during_compiled_steps():
+    """A Python-level signal handler (acpo-train's SIGTERM handler, a user's SIGALRM) runs in
+    the main thread between bytecodes, also inside a compiled call, where dynamo sees its frame
+    as one more to look up. With guard evaluation skipped after the first pass (an earlier
+    build) that lookup was a forbidden recompilation: the update died with a RuntimeError and a
+    traceback. Here a handler fires every 0.2 ms through three passes of compiled steps."""
+    import signal
+
+    calls = []
+    previous = signal.signal(signal.SIGALRM, lambda signum, frame: calls.append(signum))
+    signal.setitimer(signal.ITIMER_REAL, 0.0002, 0.0002)
+    try:
+        algo, records = _train(
+            "ppo_lag", "compiled", epochs=2, steps=4096, update_iters=3, kl_early_stop=False
+        )
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+    assert algo.core.grad_backend == "compiled"
+    assert [r["policy/passes"] for r in records] == [3.0, 3.0]
+    assert len(calls) > 100

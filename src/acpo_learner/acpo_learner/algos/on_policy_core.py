@@ -10,7 +10,6 @@ own pure actor loss, and :meth:`OnPolicyCore.finish_epoch`.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 from collections.abc import Callable, Mapping
@@ -252,40 +251,30 @@ class OnPolicyCore:
             if isinstance(actor_loss, PolicyLoss):
                 step_loss = actor_loss.eager(self.grad_backend, pass_consts)
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
-            # After the first pass every minibatch shape of the epoch has been compiled:
-            # dynamo then only tells its programs apart instead of checking every guard.
-            # (Without a compiled step there is no stance to set: set_stance imports dynamo,
-            # ~120 MB of resident memory that the hand backend never uses.)
-            if compiled is None:
-                stance = contextlib.nullcontext()
-            else:
-                stance = torch.compiler.set_stance(
-                    "default", skip_guard_eval_unsafe=pass_index > 0
-                )
+            # Dynamo checks each call's guards (no skip_guard_eval_unsafe stance after the first
+            # pass: it costs nothing measurable, and under it any Python signal handler that
+            # ran inside a compiled call was a forbidden recompilation, a crash).
             per_call = 1 if compiled is None else STEPS_PER_CALL
-            with stance:
-                for group in minibatch_groups(shuffled.minibatches(bs), per_call):
-                    minibatches += len(group)
-                    if compiled is not None:
-                        try:
-                            row, keys, mse = compiled(group, pass_consts)
-                        except CompileUnavailable as error:
-                            LOGGER.warning(
-                                "torch.compile failed (%s); using grad_backend=hand", error
-                            )
-                            self._grad_backend, compiled = "hand", None
-                            if isinstance(actor_loss, PolicyLoss):
-                                step_loss = actor_loss.eager("hand", pass_consts)
-                        else:
-                            mse_rows.append(mse)
-                            if row is not None:
-                                rows.append(row)
-                            continue
-                    for mb in group:
-                        mse_rows.append(self._critic_step(mb).unsqueeze(0))
-                        if train_actor:
-                            row, keys = self._actor_step(mb, step_loss)
-                            rows.append(row.unsqueeze(0))
+            for group in minibatch_groups(shuffled.minibatches(bs), per_call):
+                minibatches += len(group)
+                if compiled is not None:
+                    try:
+                        row, keys, mse = compiled(group, pass_consts)
+                    except CompileUnavailable as error:
+                        LOGGER.warning("torch.compile failed (%s); using grad_backend=hand", error)
+                        self._grad_backend, compiled = "hand", None
+                        if isinstance(actor_loss, PolicyLoss):
+                            step_loss = actor_loss.eager("hand", pass_consts)
+                    else:
+                        mse_rows.append(mse)
+                        if row is not None:
+                            rows.append(row)
+                        continue
+                for mb in group:
+                    mse_rows.append(self._critic_step(mb).unsqueeze(0))
+                    if train_actor:
+                        row, keys = self._actor_step(mb, step_loss)
+                        rows.append(row.unsqueeze(0))
             passes = pass_index + 1
             if train_actor:
                 kl = self.kl_old_new(batch)
