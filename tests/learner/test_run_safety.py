@@ -550,3 +550,51 @@ def assert_same_state(a, b, where="state"):
         np.testing.assert_array_equal(a, b, err_msg=where)
     else:
         assert a == b, where
+
+
+def test_a_save_from_another_thread_waits_for_the_epoch_being_written(tmp_path, monkeypatch):
+    """The learner node's lifecycle callbacks save (deactivate) while its update thread may be
+    writing an epoch's checkpoint: the second save waits for the first, then finds nothing
+    left to write, instead of writing the same checkpoint at the same time."""
+    import threading
+
+    from acpo_learner import runner
+    from safe_sim_bridge.vector import VectorEnv
+
+    run, algo = configs(tmp_path / "run", checkpoint_every=2)
+    env = VectorEnv(run.task, run.num_envs, seed=run.seed, clip_actions=run.clip_actions)
+    session = TrainingSession(run, algo, TOY_SPEC)
+    real, writing, writers, most = runner.save_checkpoint, threading.Event(), [0], [0]
+
+    def slow_save(run_dir, epoch, *args):
+        writers[0] += 1
+        most[0] = max(most[0], writers[0])
+        try:
+            if epoch == 2 and not writing.is_set():
+                writing.set()
+                time.sleep(0.3)  # a slow disk: the other thread comes in meanwhile
+            return real(run_dir, epoch, *args)
+        finally:
+            writers[0] -= 1
+
+    monkeypatch.setattr(runner, "save_checkpoint", slow_save)
+    answers = []
+
+    def deactivate():
+        writing.wait(60)
+        answers.append(session.save_recorded())
+
+    other = threading.Thread(target=deactivate)
+    other.start()
+    try:
+        for _ in range(2):
+            rollout_epoch(session.algo, env)
+            session.end_epoch(session.update())  # epoch 2: due, written slowly
+    finally:
+        other.join()
+        session.close()
+        env.close()
+    assert writing.is_set() and most[0] == 1
+    assert answers == [None]  # epoch 2 was on disk by the time it could look
+    state, _ = checkpoint.load(tmp_path / "run" / "checkpoints" / "epoch_000002")
+    assert state["core"]["epoch"] == 2

@@ -496,10 +496,12 @@ class TrainingSession:
             self.lock.release()
             raise
         self.saved_epoch = self.algo.epoch
-        self.written_epoch = self.algo.epoch  # the last epoch whose record is in metrics.jsonl
         self.updating = False
         # The last recorded epoch's state and checkpoint metadata, while it is not on disk.
         self._unsaved: tuple[dict[str, Any], dict[str, Any]] | None = None
+        # The learner node saves from its lifecycle callbacks while its update thread may be
+        # ending an epoch: one writer at a time, and a record with its state.
+        self._saving = threading.RLock()
 
     def _open(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
         clean_run_dir(self.run_dir)
@@ -581,9 +583,9 @@ class TrainingSession:
         due = self.algo.epoch % self.run.checkpoint_every == 0 or self.done
         # A copy unless it is written at once: the algorithm's tensors change from here on.
         unsaved = (state if due else copy.deepcopy(state), meta)
-        with signals_deferred():  # the record and its state, together
+        with self._saving, signals_deferred():  # the record and its state, together
             self.writer.write(record)
-            self.written_epoch, self._unsaved = self.algo.epoch, unsaved
+            self._unsaved = unsaved
             if due:
                 self._save(*unsaved)
 
@@ -595,7 +597,7 @@ class TrainingSession:
 
     def _save(self, state: dict[str, Any], meta: dict[str, Any]) -> Path:
         epoch = int(meta["epoch"])
-        with signals_deferred():
+        with self._saving, signals_deferred():
             path = save_checkpoint(self.run_dir, epoch, state, meta, self.run.keep_checkpoints)
             self.saved_epoch, self._unsaved = epoch, None
         return path
@@ -604,10 +606,11 @@ class TrainingSession:
         """Checkpoint the last epoch whose record is in ``metrics.jsonl``, if it is not on
         disk yet: its state as it was at its end, not the algorithm's now (which may be in the
         middle of the next epoch's rollout or update). Returns the checkpoint, or None."""
-        unsaved = self._unsaved
-        if unsaved is None or int(unsaved[1]["epoch"]) <= self.saved_epoch:
-            return None
-        return self._save(*unsaved)
+        with self._saving:
+            unsaved = self._unsaved
+            if unsaved is None or int(unsaved[1]["epoch"]) <= self.saved_epoch:
+                return None
+            return self._save(*unsaved)
 
     def close(self) -> None:
         """Final checkpoint (if due), close the files, release the run directory's lock."""
