@@ -445,7 +445,17 @@ def test_a_torn_last_metrics_line_is_dropped_and_a_corrupt_one_is_an_error(tmp_p
 # --------------------------------------------------------------------------- signals
 
 
-def test_signals_wait_until_the_block_is_done():
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT raises KeyboardInterrupt during the test, whatever this process inherited (a
+    background job of a non-interactive shell, such as a CI script started with ``&``, starts
+    with SIGINT ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_signals_wait_until_the_block_is_done(ctrl_c_raises):
     reached = False
     with pytest.raises(KeyboardInterrupt):
         with signals_deferred():
@@ -456,7 +466,7 @@ def test_signals_wait_until_the_block_is_done():
     assert reached
 
 
-def test_ctrl_c_during_a_checkpoint_write_lets_it_finish(tmp_path, monkeypatch):
+def test_ctrl_c_during_a_checkpoint_write_lets_it_finish(tmp_path, monkeypatch, ctrl_c_raises):
     run, algo = configs(tmp_path / "run")
     session = TrainingSession(run, algo, TOY_SPEC)
     real = checkpoint.save_file
