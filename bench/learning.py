@@ -1116,11 +1116,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.report_only:
         jobs: list[Job] = []
         by_dir = {p.run_dir: p for p in plans}
+        option_defaults = {
+            a: config_lib.to_dict(get_algorithm(a).config_class()) for a in args.algos
+        }
         for plan in plans:
             restore_run(plan, args)
             expected = config_lib.to_dict(configs[plan.algo])
             state = run_state(plan.run_dir, plan.target_epoch)
-            defaults = config_lib.to_dict(get_algorithm(plan.algo).config_class())
+            defaults = option_defaults[plan.algo]
             diff = config_mismatch(plan.run_dir, expected, defaults) if state != "fresh" else []
             if diff:
                 print(
