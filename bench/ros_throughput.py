@@ -13,7 +13,8 @@ Three ways to train the same task, N and algorithm config, each for ``--epochs``
 ``SingleThreadedExecutor``), alternating, so their ratio comes from one run; ``--reps R``
 repeats the whole sequence R times (each ratio against the same repetition's offline run);
 ``--inspection on off`` runs the graph modes with and without the sim's per-step
-``sim/reward`` and ``sim/cost`` topics.
+``sim/reward`` and ``sim/cost`` topics; ``--in-process on off`` runs the composed graph with
+its lock-step pair linked in-process (the default) and through DDS (``ACPO_IN_PROCESS``).
 
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
@@ -125,6 +126,10 @@ def main() -> None:
         help="the sim's per-step sim/reward and sim/cost topics in the graph modes",
     )  # fmt: skip
     parser.add_argument(
+        "--in-process", nargs="+", default=["on"], choices=["on", "off"],
+        help="the composed graph's lock-step pair linked in-process (ACPO_IN_PROCESS)",
+    )  # fmt: skip
+    parser.add_argument(
         "--executors", nargs="+", default=["lean"], choices=["lean", "rclpy"],
         help="ACPO_EXECUTOR values to run the graph modes with",
     )  # fmt: skip
@@ -138,21 +143,25 @@ def main() -> None:
         f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
     )
     results: dict[str, list[dict[str, float]]] = {}
-    one_rep = [(mode, None, None) for mode in args.modes if mode == "offline"]
+    one_rep = [(mode, None, None, None) for mode in args.modes if mode == "offline"]
     one_rep += [
-        (m, e, i)
+        (m, e, i, p)
         for e in args.executors
         for i in args.inspection
         for m in args.modes
         if m != "offline"
+        for p in (args.in_process if m == "composed" else ["on"])
     ]
-    for mode, executor, inspection in one_rep * args.reps:  # reps alternate the sequence
+    for mode, executor, inspection, linked in one_rep * args.reps:  # reps alternate
         label = mode
         if executor is not None:
             os.environ["ACPO_EXECUTOR"] = executor
+            os.environ["ACPO_IN_PROCESS"] = "1" if linked == "on" else "0"
             SIM_OPTIONS["inspection"] = inspection == "on"
             tags = [executor] if len(args.executors) > 1 else []
             tags += [f"inspection {inspection}"] if len(args.inspection) > 1 else []
+            if mode == "composed" and len(args.in_process) > 1:
+                tags.append(f"in-process {linked}")
             label = f"{mode} ({', '.join(tags)})" if tags else mode
         run_dir = tempfile.mkdtemp(prefix=f"ros-bench-{mode}-")
         run = RunConfig(

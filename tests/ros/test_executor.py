@@ -15,7 +15,10 @@ import rclpy
 from rcl_interfaces.srv import GetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Int32
 
 from acpo_msgs_py.executor import LeanExecutor
@@ -288,4 +291,164 @@ def test_a_long_spin_once_serves_a_request_that_comes_during_it(ctx, executor_cl
     asker.join()
     assert len(served) == 1
     client_executor.shutdown()
+    executor.shutdown()
+
+
+# ------------------------------------------------------------------ in-process delivery
+def _int_bytes(value: int) -> bytes:
+    return serialize_message(Int32(data=value))
+
+
+def _value(data: bytes) -> int:
+    return deserialize_message(data, Int32).data
+
+
+def _linked_pair(ctx, executor, limit: int | None):
+    """Nodes a and b with a ping/pong pair linked both ways: b answers ping n with pong 2n, a
+    answers pong 2n with ping n + 1 (up to ``limit``; None: without end)."""
+    a = make_node(ctx, "a", start_parameter_services=False)
+    b = make_node(ctx, "b", start_parameter_services=False)
+    ping = a.create_publisher(Int32, "ping", QOS)
+    pong = b.create_publisher(Int32, "pong", QOS)
+    got: dict[str, list[int]] = {"ping": [], "pong": []}
+
+    def on_ping(data: bytes) -> None:
+        got["ping"].append(_value(data))
+        pong.publish(_int_bytes(2 * _value(data)))
+
+    def on_pong(data: bytes) -> None:
+        got["pong"].append(n := _value(data))
+        if limit is None or n < 2 * limit:
+            ping.publish(_int_bytes(n // 2 + 1))
+
+    ping_sub = b.create_subscription(Int32, "ping", on_ping, QOS, raw=True)
+    pong_sub = a.create_subscription(Int32, "pong", on_pong, QOS, raw=True)
+    for node in (a, b):
+        executor.add_node(node)
+    executor.deliver_in_process(ping, ping_sub)
+    executor.deliver_in_process(pong, pong_sub)
+    return ping, pong, ping_sub, got
+
+
+def test_in_process_delivery_serves_a_linked_pair_without_dds(ctx, monkeypatch):
+    sent: list[str] = []
+    real = Publisher.publish
+    monkeypatch.setattr(
+        Publisher, "publish", lambda self, msg: sent.append(self.topic_name) or real(self, msg)
+    )
+    executor = LeanExecutor(context=ctx[0])
+    ping, pong, _, got = _linked_pair(ctx, executor, 300)
+    matched(executor, ping)
+    matched(executor, pong)
+    ping.publish(_int_bytes(1))
+    spin_until(executor, lambda: len(got["pong"]) == 300)
+    assert got["ping"] == list(range(1, 301))
+    assert got["pong"] == [2 * i for i in range(1, 301)]
+    # Only the linked readers are matched: nothing of the pair went through DDS.
+    assert [t for t in sent if t in ("/ping", "/pong")] == []
+    executor.shutdown()
+    assert "publish" not in vars(ping)  # shut down: the publishers are plain again
+
+
+def test_a_reader_outside_the_link_gets_every_message_and_the_linked_one_each_once(ctx):
+    executor = LeanExecutor(context=ctx[0])
+    ping, _, _, got = _linked_pair(ctx, executor, 300)
+    echo = make_node(ctx, "echo", start_parameter_services=False)
+    seen: list[int] = []
+    echo.create_subscription(Int32, "ping", lambda m: seen.append(m.data), QOS)
+    executor.add_node(echo)
+    spin_until(executor, lambda: ping.get_subscription_count() == 2)
+    ping.publish(_int_bytes(1))
+    spin_until(executor, lambda: len(got["pong"]) == 300 and len(seen) == 300)
+    for _ in range(30):  # the cold turns take DDS's copies of the linked messages: dropped
+        executor.spin_once(timeout_sec=0.01)
+    assert seen == list(range(1, 301))
+    assert got["ping"] == list(range(1, 301))
+    assert got["pong"] == [2 * i for i in range(1, 301)]
+    executor.shutdown()
+
+
+def test_other_publishers_still_reach_a_linked_subscription(ctx):
+    executor = LeanExecutor(context=ctx[0])
+    ping, _, _, got = _linked_pair(ctx, executor, 1)
+    rogue = make_node(ctx, "rogue", start_parameter_services=False)
+    rogue_pub = rogue.create_publisher(Int32, "ping", QOS)
+    spin_until(executor, lambda: rogue_pub.get_subscription_count() == 1)
+    rogue_pub.publish(Int32(data=7))
+    spin_until(executor, lambda: got["ping"] == [7])  # through DDS, at the next cold turn
+    ping.publish(_int_bytes(1))
+    spin_until(executor, lambda: got["ping"] == [7, 1] and got["pong"][-1:] == [2])
+    executor.shutdown()
+
+
+def test_timers_and_other_topics_are_served_while_deliveries_keep_coming(ctx):
+    executor = LeanExecutor(context=ctx[0])
+    ping, _, _, got = _linked_pair(ctx, executor, None)  # answers without end
+    other = make_node(ctx, "other", start_parameter_services=False)
+    ticks: list[int] = []
+    other.create_timer(0.01, lambda: ticks.append(1))
+    news: list[int] = []
+    news_pub = other.create_publisher(Int32, "news", QOS)
+    other.create_subscription(Int32, "news", lambda m: news.append(m.data), QOS)
+    executor.add_node(other)
+    matched(executor, news_pub)
+    ping.publish(_int_bytes(1))
+    news_pub.publish(Int32(data=5))
+    spin_until(executor, lambda: len(ticks) >= 5 and news == [5])
+    assert len(got["pong"]) > 100  # the pair ran on meanwhile
+    executor.shutdown()
+
+
+def test_a_destroyed_subscription_unlinks_its_publisher(ctx):
+    executor = LeanExecutor(context=ctx[0])
+    ping, _, ping_sub, got = _linked_pair(ctx, executor, 1)
+    b = next(n for n in executor.get_nodes() if n.get_name() == "b")
+    assert "publish" in vars(ping)
+    b.destroy_subscription(ping_sub)
+    later: list[int] = []
+    b.create_subscription(Int32, "ping", lambda m: later.append(m.data), QOS)
+    spin_until(executor, lambda: ping.get_subscription_count() == 1)
+    ping.publish(_int_bytes(4))  # the link is gone: through DDS to the new subscription
+    spin_until(executor, lambda: later == [4])
+    assert "publish" not in vars(ping) and got["ping"] == []
+    executor.shutdown()
+
+
+def test_an_inactive_lifecycle_publisher_delivers_nothing(ctx):
+    context, nodes = ctx
+    managed = LifecycleNode("managed", context=context, start_parameter_services=False)
+    nodes.append(managed)
+    pub = managed.create_lifecycle_publisher(Int32, "state", QOS)
+    reader = make_node(ctx, "reader", start_parameter_services=False)
+    got: list[int] = []
+    sub = reader.create_subscription(
+        Int32, "state", lambda data: got.append(_value(data)), QOS, raw=True
+    )
+    executor = LeanExecutor(context=context)
+    for node in (managed, reader):
+        executor.add_node(node)
+    executor.deliver_in_process(pub, sub)
+    pub.publish(_int_bytes(1))  # not activated: dropped, as rclpy's lifecycle publisher does
+    pub.on_activate(None)
+    pub.publish(_int_bytes(2))
+    spin_until(executor, lambda: got == [2])
+    for _ in range(5):
+        executor.spin_once(timeout_sec=0.01)
+    assert got == [2]
+    executor.shutdown()
+
+
+def test_deliver_in_process_refuses_what_it_cannot_link(ctx):
+    node = make_node(ctx, "n", start_parameter_services=False)
+    pub = node.create_publisher(Int32, "topic", QOS)
+    typed = node.create_subscription(Int32, "topic", lambda m: None, QOS)
+    raw = node.create_subscription(Int32, "other", lambda m: None, QOS, raw=True)
+    executor = LeanExecutor(context=ctx[0])
+    with pytest.raises(ValueError, match="on this executor"):
+        executor.deliver_in_process(pub, raw)
+    executor.add_node(node)
+    with pytest.raises(ValueError, match="serialized bytes"):
+        executor.deliver_in_process(pub, typed)
+    with pytest.raises(ValueError, match="is not"):
+        executor.deliver_in_process(pub, raw)
     executor.shutdown()

@@ -8,12 +8,14 @@ reorders and mixes nothing.
 
 from __future__ import annotations
 
+import collections
 import itertools
 
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension, UInt8MultiArray
 
@@ -72,11 +74,23 @@ def assert_same_run(offline: list[dict], graph: list[dict], dir_a, dir_b) -> Non
         np.testing.assert_allclose(tb[key].numpy(), ta[key].numpy(), rtol=1e-5, atol=1e-5)
 
 
-def test_composed_graph_reproduces_the_offline_runner(tmp_path, context):
+@pytest.mark.parametrize("in_process", [True, False], ids=["in-process", "through-dds"])
+def test_composed_graph_reproduces_the_offline_runner(tmp_path, context, monkeypatch, in_process):
     cfg = small_config()
     offline = train(run_config(tmp_path / "offline"), cfg)
-    graph = run_stack(run_config(tmp_path / "graph"), cfg, "/eq", context, timeout_sec=120)
+    sent: collections.Counter[str] = collections.Counter()
+    real = Publisher.publish
+    monkeypatch.setattr(
+        Publisher, "publish", lambda self, msg: sent.update([self.topic_name]) or real(self, msg)
+    )
+    graph = run_stack(
+        run_config(tmp_path / "graph"), cfg, "/eq", context, timeout_sec=120, in_process=in_process
+    )
     assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
+    # Linked in-process, the lock-step pair sends nothing through DDS (no other reader).
+    lockstep = sent["/eq/sim/observation"] + sent["/eq/executor/action"]
+    assert (lockstep == 0) if in_process else (lockstep >= 2 * 400)
+    assert sent["/eq/sim/transitions"] >= 2 and sent["/eq/learner/policy"] >= 2
     last = graph[-1]
     assert last["ros/chunks_accepted"] == 2  # 200 vector steps per epoch, chunks of 250
     rejected = [k for k in last if k.startswith("ros/chunks_") and k != "ros/chunks_accepted"]

@@ -30,6 +30,19 @@ a coroutine ``Task`` whose guard-condition triggers wake the next wait for nothi
   Everything else (timers, services, clients, guard conditions, waitables, coroutine
   callbacks, tasks from ``create_task``) goes through rclpy's own handler path unchanged.
 
+**In-process delivery** (:meth:`LeanExecutor.deliver_in_process`, what rclcpp's intra-process
+communication does for C++ nodes): a publisher and a subscription of two nodes on this
+executor can be linked. A message published then goes to the subscription's callback
+directly, its bytes as published, served in the executor's next turn without an rcl wait;
+it goes to DDS only while readers other than the linked ones are matched (``ros2 topic
+echo``, a recorder), and the copy DDS delivers back to the linked subscription is dropped,
+so each message reaches it once. The linked subscription joins the wait set with the cold
+entities, so what other publishers send it (a rogue, a forger, a second sim) is still taken
+and judged by its callback, at most :data:`EVENT_PERIOD` s late. While deliveries keep
+coming (a lock-step pair answers each message with the next), the wait set is still polled
+every :data:`LOCAL_POLL_PERIOD` s, so timers and the other nodes' topics are served meanwhile.
+``acpo-stack`` links its lock-step pair (``sim/observation``, ``executor/action``).
+
 All ready entities of one wait are served, in rclpy's order (per node: timers, subscriptions,
 guard conditions, clients, services; waitables first), before the next wait. Written against
 rclpy 7.1.6 (Jazzy; pinned in ``requirements-ros.txt``): it uses the executor's internal
@@ -42,6 +55,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -58,9 +72,12 @@ from rclpy.executors import (
     TimeoutException,
 )
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.serialization import serialize_message
 from rclpy.subscription import Subscription
 from rclpy.utilities import timeout_sec_to_nsec
 from rclpy.waitable import NumberOfEntities
+
+from acpo_msgs_py.qos import ReaderCount
 
 _KINDS = ("subscriptions", "timers", "clients", "services", "guards", "waitables")
 
@@ -68,6 +85,14 @@ _KINDS = ("subscriptions", "timers", "clients", "services", "guards", "waitables
 #: QoS-event handlers): the most they are served late.
 EVENT_PERIOD = 0.1
 EVENT_PERIOD_NS = int(EVENT_PERIOD * 1e9)
+
+#: Seconds between two polls of the wait set while in-process deliveries keep the executor
+#: busy: the most a timer or another topic's message is served late meanwhile.
+LOCAL_POLL_PERIOD = 0.005
+LOCAL_POLL_PERIOD_NS = int(LOCAL_POLL_PERIOD * 1e9)
+
+#: How many messages a link remembers as sent to DDS too, to drop their copies coming back.
+ECHOES = 64
 
 
 class _Plan:
@@ -87,6 +112,7 @@ class _Plan:
         # Subscriptions served directly: a plain-function callback (not a coroutine).
         self.direct: set[int] = set()
         self.polled: list[tuple[Any, Any]] = []  # the waitables in this turn's wait set
+        self.linked: list[Any] = []  # subscriptions fed in-process: polled with the cold
         self.cold = False  # whether this turn's wait set holds the cold entities
         self.cold_due = 0  # time.monotonic_ns() of the next turn that holds them
         count = NumberOfEntities()
@@ -138,6 +164,8 @@ class _Plan:
             self.stack.close()
             raise
         self.not_events = [w for w in self.waitables if not isinstance(w[0], EventHandler)]
+        self.hot = [sub for sub, _ in self.subs if id(sub) not in executor._echoes]
+        self.linked = [sub for sub, _ in self.subs if id(sub) in executor._echoes]
         for sub, _ in self.subs:
             if sub._callback_type is Subscription.CallbackType.MessageOnly and not (
                 inspect.iscoroutinefunction(sub.callback)
@@ -166,7 +194,7 @@ class _Plan:
         cold entities' due time (module docstring) and so must be waited again."""
         ws = self.wait_set
         ws.clear_entities()
-        for sub, _ in self.subs:
+        for sub in self.hot:
             ws.add_subscription(sub.handle)
         for tmr, _ in self.timers:
             ws.add_timer(tmr.handle)
@@ -181,6 +209,8 @@ class _Plan:
         if now >= self.cold_due:
             self.cold_due = now + EVENT_PERIOD_NS
             self.cold, self.polled = True, self.waitables
+            for sub in self.linked:
+                ws.add_subscription(sub.handle)
             for cli, _ in self.clients:
                 ws.add_client(cli.handle)
             for srv, _ in self.services:
@@ -216,6 +246,13 @@ class LeanExecutor(SingleThreadedExecutor):
         self._recheck = True  # the entities may have changed since the plan was made
         self._ready: deque[tuple[Callable[[], Any], Any, Any]] = deque()
         self._served_tasks = False
+        # In-process delivery (module docstring): the links, the deliveries waiting to be
+        # served, and per linked subscription the messages also sent to DDS (their echoes).
+        self._routes: list[_Route] = []
+        self._echoes: dict[int, deque[bytes]] = {}
+        self._local: deque[tuple[Callable[[], Any], Any, Any]] = deque()
+        self._poll_due = 0
+        self._spinner = 0  # the thread serving the deliveries (threading.get_ident())
         self._takes = {
             "sub": self._take_subscription,
             "timer": self._take_timer,
@@ -274,6 +311,8 @@ class LeanExecutor(SingleThreadedExecutor):
         became ready."""
         plan = self._plan
         if plan is None or self._recheck or self._tasks or plan.nodes != nodes:
+            if self._routes:
+                self._prune_routes(nodes)
             key = self._key(nodes)
             if plan is None or plan.key != key:
                 self._drop_plan()
@@ -326,16 +365,77 @@ class LeanExecutor(SingleThreadedExecutor):
             if not entity.callback_group.can_execute(entity):
                 continue
             if kind == "sub" and id(entity) in plan.direct:
-                ready.append((_DirectTake(entity), entity, owner))
+                ready.append((_DirectTake(entity, self._echoes.get(id(entity))), entity, owner))
             else:
                 fn = self._takes[kind]
                 ready.append((self._make_handler(entity, owner, fn), entity, owner))
+
+    def _prune_routes(self, nodes: list[Any]) -> None:
+        """Unlink what is no longer on this executor (a node removed, an entity destroyed)."""
+        for route in list(self._routes):
+            if route.node not in nodes or route.publisher not in route.node.publishers:
+                self._unlink(route)
+                continue
+            for target in list(route.targets):
+                sub, node, _ = target
+                if node not in nodes or sub not in node.subscriptions:
+                    route.targets.remove(target)
+                    self._echoes.pop(id(sub), None)
+                    self._drop_plan()
+            if not route.targets:
+                self._unlink(route)
+
+    def _unlink(self, route: _Route) -> None:
+        self._routes.remove(route)
+        for sub, _, _ in route.targets:
+            self._echoes.pop(id(sub), None)
+        route.targets.clear()
+        route.publisher.__dict__.pop("publish", None)  # the class's own publish again
+        self._drop_plan()
 
     def _drop_plan(self) -> None:
         self._recheck = True
         if self._plan is not None:
             self._plan.close()
             self._plan = None
+
+    # ------------------------------------------------------------ in-process delivery
+    def deliver_in_process(self, publisher: Any, subscription: Any) -> None:
+        """Link ``publisher`` to ``subscription`` (module docstring): both of nodes on this
+        executor, of the same topic, the subscription's callback a plain function. Undone
+        when either is destroyed or its node is removed from the executor."""
+        nodes = list(self.get_nodes())
+        pub_node = next((n for n in nodes if publisher in n.publishers), None)
+        sub_node = next((n for n in nodes if subscription in n.subscriptions), None)
+        if pub_node is None or sub_node is None:
+            raise ValueError("deliver_in_process: both nodes must be on this executor")
+        if publisher.topic_name != subscription.topic_name:
+            raise ValueError(
+                f"deliver_in_process: {publisher.topic_name} is not {subscription.topic_name}"
+            )
+        if not subscription.raw:
+            raise ValueError("deliver_in_process: the subscription must take serialized bytes")
+        if subscription._callback_type is not Subscription.CallbackType.MessageOnly or (
+            inspect.iscoroutinefunction(subscription.callback)
+        ):
+            raise ValueError("deliver_in_process: the callback must be a plain function")
+        if id(subscription) in self._echoes:
+            raise ValueError(f"deliver_in_process: {subscription.topic_name} is linked already")
+        route = next((r for r in self._routes if r.publisher is publisher), None)
+        if route is None:
+            route = _Route(self, publisher, pub_node)
+            self._routes.append(route)
+            publisher.publish = route  # this instance's publish (undone by _unlink)
+        # Room for every copy the subscription's history can hold, and those in flight.
+        echoes: deque[bytes] = deque(maxlen=ECHOES + subscription.qos_profile.depth)
+        route.targets.append((subscription, sub_node, echoes))
+        self._echoes[id(subscription)] = echoes
+        self._drop_plan()
+
+    def _deliver(self, route: _Route, sub: Any, node: Any, msg: bytes) -> None:
+        self._local.append((_LocalDelivery(route, sub, node, msg), sub, node))
+        if threading.get_ident() != self._spinner:
+            self.wake()  # published from another thread: the wait must end for it
 
     # ------------------------------------------------------- rclpy's entry points
     def wait_for_ready_callbacks(
@@ -344,7 +444,23 @@ class LeanExecutor(SingleThreadedExecutor):
         if nodes is not None:  # rclpy's path serves a subset of nodes; not used by the stack
             return super().wait_for_ready_callbacks(timeout_sec, nodes, condition)
         if not self._ready:
-            self._wait_once(timeout_sec, condition if callable(condition) else bool)
+            condition = condition if callable(condition) else bool
+            if self._local:
+                self._spinner = threading.get_ident()
+                now = time.monotonic_ns()
+                if now < self._poll_due and not self._is_shutdown:
+                    return self._local.popleft()
+                # Due: poll the wait set (no waiting) before the next delivery.
+                self._poll_due = now + LOCAL_POLL_PERIOD_NS
+                try:
+                    self._wait_once(0.0, condition)
+                except TimeoutException:
+                    pass
+                if not self._ready:
+                    return self._local.popleft()
+            else:
+                self._wait_once(timeout_sec, condition)
+                self._spinner = threading.get_ident()
         return self._ready.popleft()
 
     def _spin_once_impl(self, timeout_sec: Any = None, wait_condition: Any = lambda: False):
@@ -360,23 +476,106 @@ class LeanExecutor(SingleThreadedExecutor):
     def remove_node(self, node: Any) -> None:
         super().remove_node(node)
         self._ready = deque(r for r in self._ready if r[2] is not node)
+        self._local = deque(r for r in self._local if r[2] is not node)
+        self._prune_routes(list(self.get_nodes()))
         self._drop_plan()
 
     def shutdown(self, timeout_sec: float | None = None) -> bool:
         done = super().shutdown(timeout_sec)
         self._ready.clear()
+        self._local.clear()
+        for route in list(self._routes):
+            self._unlink(route)
         self._drop_plan()
         return done
+
+
+class _Route:
+    """A linked publisher's ``publish``: to its in-process subscriptions directly; to DDS only
+    while other readers are matched (each such message remembered, to drop its echo)."""
+
+    __slots__ = ("executor", "node", "publish_dds", "publisher", "readers", "targets")
+
+    def __init__(self, executor: LeanExecutor, publisher: Any, node: Any) -> None:
+        self.executor = executor
+        self.publisher = publisher
+        self.node = node
+        self.publish_dds = type(publisher).publish.__get__(publisher)  # the class's publish
+        self.readers = ReaderCount(publisher)  # the linked ones among them
+        self.targets: list[tuple[Any, Any, deque[bytes]]] = []  # (sub, its node, echoes)
+
+    def __call__(self, msg: Any) -> None:
+        if not getattr(self.publisher, "_enabled", True):
+            self.publish_dds(msg)  # an inactive lifecycle publisher: it says so, sends nothing
+            return
+        targets = self.targets
+        data = msg if isinstance(msg, bytes) else serialize_message(msg)  # what DDS would give
+        for sub, node, _ in targets:
+            self.executor._deliver(self, sub, node, data)
+        if self.readers() > len(targets):
+            for _, _, echoes in targets:
+                echoes.append(data)
+            self.publish_dds(msg)
+            # A reader on this executor takes one message per wait: poll before the next
+            # delivery, so that it keeps up as it would without the link.
+            self.executor._poll_due = 0
+
+    def lost(self, sub: Any, msg: bytes) -> None:
+        """``sub`` was destroyed with ``msg`` on its way: unlink it, send ``msg`` by DDS."""
+        for target in [t for t in self.targets if t[0] is sub]:
+            self.targets.remove(target)
+            self.executor._echoes.pop(id(sub), None)
+        if not self.targets and self in self.executor._routes:
+            self.executor._unlink(self)
+        self.executor._drop_plan()
+        self.publish_dds(msg)
+
+
+class _LocalDelivery:
+    """One in-process message (its serialized bytes) for a linked subscription's callback,
+    called in its callback group like :class:`_DirectTake` (a busy group: queued again)."""
+
+    __slots__ = ("_error", "msg", "node", "route", "sub")
+
+    def __init__(self, route: _Route, sub: Any, node: Any, msg: bytes) -> None:
+        self.route, self.sub, self.node, self.msg = route, sub, node, msg
+        self._error: BaseException | None = None
+
+    def __call__(self) -> None:
+        sub = self.sub
+        try:
+            with sub.handle:
+                pass
+        except InvalidHandle:  # destroyed since the publish: the link is gone
+            self.route.lost(sub, self.msg)
+            return
+        group = sub.callback_group
+        if not group.beginning_execution(sub):
+            self.route.executor._local.append((self, sub, self.node))
+            return
+        try:
+            sub.callback(self.msg)
+        except BaseException as error:
+            self._error = error
+        finally:
+            group.ending_execution(sub)
+
+    def exception(self) -> BaseException | None:
+        return self._error
+
+    def result(self) -> None:
+        return None
 
 
 class _DirectTake:
     """Take one message from a subscription and call its (plain) callback, now, in its
     callback group, with the Task-like ``exception()``/``result()`` the spin loop reads."""
 
-    __slots__ = ("_error", "sub")
+    __slots__ = ("_error", "echoes", "sub")
 
-    def __init__(self, sub: Any) -> None:
+    def __init__(self, sub: Any, echoes: deque[bytes] | None = None) -> None:
         self.sub = sub
+        self.echoes = echoes  # a linked subscription's messages that came in-process already
         self._error: BaseException | None = None
 
     def __call__(self) -> None:
@@ -388,7 +587,12 @@ class _DirectTake:
             with sub.handle:
                 msg_info = sub.handle.take_message(sub.msg_type, sub.raw)
             if msg_info is not None:
-                sub.callback(msg_info[0])
+                msg = msg_info[0]
+                echoes = self.echoes
+                if echoes and msg in echoes:
+                    echoes.remove(msg)  # DDS's copy of an in-process delivery: had it
+                    return
+                sub.callback(msg)
         except InvalidHandle:
             pass  # destroyed since the wait: nothing to take
         except BaseException as error:

@@ -9,6 +9,9 @@ within seconds that a killed learner's writer is gone (docs/protocol.md, "Which 
 
 from __future__ import annotations
 
+import time
+from typing import Any
+
 from rclpy.duration import Duration
 from rclpy.qos import (
     DurabilityPolicy,
@@ -115,6 +118,31 @@ def incompatible_peers(node, topic: str, qos: QoSProfile, publisher: bool) -> li
             name = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
             found.append(f"{name}: {reason.strip()}")
     return sorted(found)
+
+
+#: Seconds a publisher's matched-reader count is reused (:class:`ReaderCount`): the most a
+#: reader that joins waits for its first message of a per-step topic.
+READER_COUNT_PERIOD = 0.1
+
+
+class ReaderCount:
+    """How many subscriptions ``publisher`` has matched, asked of rcl at most every
+    :data:`READER_COUNT_PERIOD` s. A per-step publish that asks each time (to skip topics
+    no one reads) spends ~5 us per question, a tenth of the sim's exchange."""
+
+    __slots__ = ("_count", "_due", "publisher")
+
+    def __init__(self, publisher: Any) -> None:
+        self.publisher = publisher
+        self._count = 0
+        self._due = 0
+
+    def __call__(self) -> int:
+        now = time.monotonic_ns()
+        if now >= self._due:
+            self._count = self.publisher.get_subscription_count()
+            self._due = now + int(READER_COUNT_PERIOD * 1e9)
+        return self._count
 
 
 def qos_report(node, endpoints) -> str:

@@ -34,7 +34,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 from acpo_msgs_py import codec, params
 from acpo_msgs_py.codec import MessageError, NodeStatus
-from acpo_msgs_py.qos import LOCKSTEP_TOPICS, qos_for, qos_report, quiet_events
+from acpo_msgs_py.qos import LOCKSTEP_TOPICS, ReaderCount, qos_for, qos_report, quiet_events
 from acpo_msgs_py.run import destroyed_on_error, run_node
 from acpo_msgs_py.topics import TOPICS
 from safe_sim_bridge.lockstep import (
@@ -117,6 +117,7 @@ class SimNode(LifecycleNode):
             self._last_status = 0.0
             self._crowd = ""  # the last second-publisher report
             self._pubs: dict[str, Any] = {}
+            self._readers: dict[str, ReaderCount] = {}  # of the per-step inspection topics
             self._subs: list[Any] = []
             self._alive_policy_writers: int | None = None  # from the policy's liveliness events
             self._timers: list[Any] = []
@@ -145,6 +146,7 @@ class SimNode(LifecycleNode):
             self._pubs[key] = self.create_lifecycle_publisher(
                 msg_type, TOPICS[key].name, qos_for(key), **events
             )
+            self._readers[key] = ReaderCount(self._pubs[key])
         self._status_pub = self.create_publisher(
             codec.message_class(TOPICS["diagnostics"].msg_type),
             TOPICS["diagnostics"].name,
@@ -215,6 +217,7 @@ class SimNode(LifecycleNode):
         if self._status_pub is not None:
             self.destroy_publisher(self._status_pub)
         self._subs, self._pubs, self._timers, self._status_pub = [], {}, [], None
+        self._readers = {}
         self._alive_policy_writers = None
         if self.sim is not None:
             self.sim.close()
@@ -408,11 +411,11 @@ class SimNode(LifecycleNode):
             # so DDS would deliver the message to no one else (the lock-step rollout runs ~20 %
             # faster without them; bench/RESULTS.md).
             reward_pub, cost_pub = self._pubs["reward"], self._pubs["cost"]
-            if reward_pub.get_subscription_count():
+            if self._readers["reward"]():
                 reward_pub.publish(
                     codec.encode_reward(out.reward, out.seq, version, sim_id, **ids)
                 )
-            if cost_pub.get_subscription_count():
+            if self._readers["cost"]():
                 cost_pub.publish(codec.encode_cost(out.cost, out.seq, version, sim_id, **ids))
         if out.chunk is not None:
             c = out.chunk
@@ -458,6 +461,13 @@ class SimNode(LifecycleNode):
     def _reject(self, counter: str, err: Exception) -> None:
         self.counters[counter] += 1
         self.get_logger().warning(f"{counter}: {err}", throttle_duration_sec=5.0)
+
+    def lockstep_endpoints(self) -> tuple[Any, Any] | None:
+        """The lock-step pair's sim side, ``(sim/observation publisher, executor/action
+        subscription)``, while configured (``acpo-stack`` links them in-process); else None."""
+        if not self._subs:
+            return None
+        return self._pubs["observation"], self._subs[0]
 
     def all_counters(self) -> dict[str, int]:
         core = self.sim.counters if self.sim is not None else {}

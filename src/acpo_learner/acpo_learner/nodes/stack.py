@@ -25,6 +25,15 @@ much per lock-step exchange, and in 4 of 4 small HalfCheetah runs it stopped mak
 (it re-submits ready entities of busy callback groups faster than its two workers drain them).
 ``run_stack(executor_class=...)`` still takes another executor class for experiments, and
 ``ACPO_EXECUTOR=rclpy`` selects rclpy's own.
+
+In-process delivery: on the lean executor the lock-step pair (``sim/observation`` from the sim
+to the executor, ``executor/action`` back) is linked in-process
+(:meth:`~acpo_msgs_py.executor.LeanExecutor.deliver_in_process`, as rclcpp's intra-process
+communication links C++ nodes of one process): each message's serialized bytes go to the
+other node's callback without a trip through DDS and an rcl wait, and to DDS as well while
+another reader (``ros2 topic echo``, ``--record``) is matched. Messages other publishers send
+on those topics are still taken and judged. ``ACPO_IN_PROCESS=0`` turns it off (every
+message through DDS, as before; ``bench/ros_throughput.py --in-process on off``).
 """
 
 from __future__ import annotations
@@ -96,6 +105,7 @@ def run_stack(
     record: str | os.PathLike | None = None,
     recorded: dict[str, int] | None = None,
     sim_options: dict[str, Any] | None = None,
+    in_process: bool | None = None,
 ) -> list[dict[str, Any]]:
     """Train through the composed graph; return the learner's per-epoch records.
 
@@ -107,7 +117,11 @@ def run_stack(
     Recorder`, on this executor), finalised on the way out, also after an error;
     ``recorded`` (a dict) receives its message count per topic. ``sim_options``: more sim
     node parameters (:class:`~safe_sim_bridge.sim_node.SimNodeOptions`, e.g. ``image_period``).
+    ``in_process``: link the lock-step pair in-process (module docstring); None: unless
+    ``ACPO_IN_PROCESS=0``.
     """
+    if in_process is None:
+        in_process = in_process_default()
     overrides = node_parameters(run, algo_config)
     overrides["sim"] += _parameters(sim_options or {})
     kwargs = {"namespace": namespace, "context": context}
@@ -133,7 +147,8 @@ def run_stack(
             )
             nodes.append(rec_node)
             recorder = Recorder(rec_node, record, namespace)
-        nodes.append(PolicyExecutor(parameter_overrides=overrides["executor"], **lean))
+        policy_executor = PolicyExecutor(parameter_overrides=overrides["executor"], **lean)
+        nodes.append(policy_executor)
         sim = SimNode(parameter_overrides=overrides["sim"], **lean)
         nodes.append(sim)
         bring_up(sim)
@@ -141,6 +156,10 @@ def run_stack(
             executor.add_node(node)
         if learner.session is None or sim.sim is None:
             raise ConfigureError("a node failed to configure (the reason is in its log)")
+        if in_process and hasattr(executor, "deliver_in_process"):
+            obs_pub, action_sub = sim.lockstep_endpoints()
+            executor.deliver_in_process(obs_pub, policy_executor.obs_sub)
+            executor.deliver_in_process(policy_executor.action_pub, action_sub)
         if stop is not None:
             stop.executor = executor
         finished = spin_until(executor, learner.done, stop, timeout_sec)
@@ -158,6 +177,14 @@ def run_stack(
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
+
+
+def in_process_default() -> bool:
+    """``ACPO_IN_PROCESS`` (default on): whether ``acpo-stack`` links its lock-step pair."""
+    value = os.environ.get("ACPO_IN_PROCESS", "1").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on", "no", "yes"):
+        raise ValueError(f"ACPO_IN_PROCESS={value!r}: expected 0 or 1")
+    return value in ("1", "true", "on", "yes")
 
 
 def record_path(value: str | None, run_dir: str) -> Path | None:
