@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from acpo_learner.cli import evaluate, export, plot, train
 from acpo_learner.core import checkpoint
@@ -267,3 +268,32 @@ def test_an_interruption_says_what_is_left_to_resume(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "acpo-train: interrupted; the last completed epoch, 3, is checkpointed in" in err
     assert "--resume true" in err
+
+
+class _Interrupted(torch.autograd.Function):
+    """A backward that is interrupted, as a signal handler raising in it would be."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x * 2
+
+    @staticmethod
+    def backward(ctx, grad):
+        raise KeyboardInterrupt
+
+
+def _interrupted_backward_under_anomaly_mode() -> None:
+    x = torch.ones(3, requires_grad=True)
+    with torch.autograd.detect_anomaly(check_nan=False), pytest.raises(KeyboardInterrupt):
+        _Interrupted.apply(x).sum().backward()
+
+
+def test_an_interrupt_in_a_traced_backward_prints_no_forward_traceback(recwarn):
+    # torch.compile traces backward under anomaly mode; an interrupt there makes torch warn
+    # with the forward pass's stack, 30 lines ahead of acpo-train's one-line message.
+    _interrupted_backward_under_anomaly_mode()
+    assert any("Error detected in" in str(w.message) for w in recwarn.list)
+    recwarn.clear()
+    with train.quiet_traced_backward():
+        _interrupted_backward_under_anomaly_mode()
+    assert not [w for w in recwarn.list if "Error detected in" in str(w.message)]

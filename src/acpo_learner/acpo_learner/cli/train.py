@@ -13,8 +13,11 @@ was started with SIGINT ignored (a background job of a non-interactive shell).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
 from acpo_learner import config as config_lib
@@ -85,6 +88,19 @@ def stop_on_signals() -> dict[int, Any]:
     }
 
 
+@contextlib.contextmanager
+def quiet_traced_backward() -> Iterator[None]:
+    """Without torch's "Error detected in ...Backward" warning. torch.compile traces the
+    backward pass under anomaly mode (to keep forward stack traces), so a Ctrl-C or SIGTERM
+    that lands there printed a 30-line forward traceback before the one-line interrupt
+    message. The error itself still propagates, with its own message."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message=r"Error detected in \w+Backward", category=UserWarning
+        )
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
     prog = "acpo-train"
     errors.show_warnings(prog)
@@ -95,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:  # invalid config values: say which, no traceback
             return errors.report(prog, error, errors.USAGE)
         try:
-            records = train(run, algo_config)
+            with quiet_traced_backward():
+                records = train(run, algo_config)
         except KeyboardInterrupt:
             return errors.interrupted(prog, run.run_dir)
         except Exception as error:
