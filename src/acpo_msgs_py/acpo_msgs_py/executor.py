@@ -40,7 +40,10 @@ so each message reaches it once. The linked subscription joins the wait set with
 entities, so what other publishers send it (a rogue, a forger, a second sim) is still taken
 and judged by its callback, at most :data:`EVENT_PERIOD` s late. While deliveries keep
 coming (a lock-step pair answers each message with the next), the wait set is still polled
-every :data:`LOCAL_POLL_PERIOD` s, so timers and the other nodes' topics are served meanwhile.
+every :data:`LOCAL_POLL_PERIOD` s, so timers and the other nodes' topics are served meanwhile
+(and after every message sent to DDS too, so that a reader on this executor, which takes one
+message per wait, keeps up). A link is undone when either end is destroyed or its node is
+removed; a message on its way to a destroyed subscription goes out by DDS instead.
 ``acpo-stack`` links its lock-step pair (``sim/observation``, ``executor/action``).
 
 All ready entities of one wait are served, in rclpy's order (per node: timers, subscriptions,
