@@ -29,6 +29,7 @@ from acpo_learner.runner import (
     RunDirNotEmpty,
     TaskSpec,
     TrainingSession,
+    interrupt,
     latest_checkpoint,
     load_algorithm,
     read_metrics,
@@ -485,6 +486,40 @@ def test_ctrl_c_during_a_checkpoint_write_lets_it_finish(tmp_path, monkeypatch, 
         session.close()
     state, _ = checkpoint.load(tmp_path / "run" / "checkpoints" / "epoch_000000")
     assert state["core"]["epoch"] == 0
+
+
+class _Finalized:
+    """Receives the signal while its finalizer runs (as a torch or generator finalizer may)."""
+
+    def __del__(self) -> None:
+        interrupt(signal.SIGTERM, None)  # what the handler does when the signal lands here
+
+
+def test_an_interrupt_that_python_drops_in_a_finalizer_still_stops_training(tmp_path, monkeypatch):
+    """Python prints "Exception ignored in ..." and drops what a signal handler raises while
+    a finalizer runs; the run must stop anyway, at the end of that update, and leave the
+    last recorded epoch's checkpoint, as an interrupt in an update does."""
+    from acpo_learner.runner import TrainingSession as Session
+
+    run, algo = configs(tmp_path / "run")
+    real = Session.update
+    calls = []
+
+    def update(self):
+        calls.append(1)
+        record = real(self)
+        if len(calls) == 2:
+            _Finalized()  # dropped at once: its __del__ gets the "signal"
+        return record
+
+    monkeypatch.setattr(Session, "update", update)
+    with pytest.raises(KeyboardInterrupt):
+        train(run, algo)
+    assert len(calls) == 2
+    assert [r["epoch"] for r in read_metrics(run.run_dir)] == [1]
+    assert json.loads((tmp_path / "run" / "checkpoints" / "latest.json").read_text())["epoch"] == 1
+    monkeypatch.undo()
+    assert [r["epoch"] for r in train(configs(tmp_path / "again")[0], algo)] == [1, 2, 3, 4]
 
 
 class Interrupted(Exception):

@@ -420,6 +420,27 @@ def remove_run_files(run_dir: Path) -> None:
             path.unlink()
 
 
+#: Set by :func:`interrupt`; cleared by :func:`train` as it starts and ends.
+_INTERRUPTED = threading.Event()
+
+
+def interrupt(signum: int, frame: Any) -> None:
+    """A SIGINT/SIGTERM handler that stops :func:`train` (``acpo-train`` installs it): it
+    raises ``KeyboardInterrupt`` at once, and it also leaves a flag that :func:`train` checks
+    after every rollout and every update. Python drops an exception that a signal handler
+    raises while a finalizer runs (a ``__del__``, a weakref callback, an abandoned
+    generator's ``close``: "Exception ignored in ..."), and the run would then train on to
+    its end; the flag stops it at the next check."""
+    del signum, frame
+    _INTERRUPTED.set()
+    raise KeyboardInterrupt
+
+
+def _stop_if_interrupted() -> None:
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt  # an interrupt whose exception was dropped (see interrupt)
+
+
 @contextlib.contextmanager
 def signals_deferred() -> Iterator[None]:
     """Hold SIGINT/SIGTERM back until the block is done (then deliver them), so Ctrl-C never
@@ -663,12 +684,15 @@ def train(
             bar.update(steps - bar.n + algo.epoch * steps_per_epoch)
 
     records: list[dict[str, Any]] = []
+    _INTERRUPTED.clear()
     try:
         while not session.done:
             start = time.perf_counter()
             rollout_epoch(algo, env, None if bar is None else advance_bar)
             rollout_time = time.perf_counter() - start
+            _stop_if_interrupted()
             record = session.update()
+            _stop_if_interrupted()
             elapsed = time.perf_counter() - start
             record.update(epoch_timing(steps_per_epoch, rollout_time, elapsed))
             session.end_epoch(record)
@@ -679,6 +703,7 @@ def train(
                 bar.update(algo.epoch * steps_per_epoch - bar.n)
                 bar.set_postfix(**progress_fields(record))
     finally:
+        _INTERRUPTED.clear()
         try:
             if bar is not None:
                 bar.close()

@@ -24,7 +24,7 @@ from acpo_learner import config as config_lib
 from acpo_learner.algos import ALGORITHMS, get_algorithm
 from acpo_learner.algos.acpo import PRESETS
 from acpo_learner.cli import errors
-from acpo_learner.runner import RunConfig, train
+from acpo_learner.runner import RunConfig, interrupt, train
 
 
 def build_parser(algo: str, prog: str = "acpo-train") -> argparse.ArgumentParser:
@@ -75,17 +75,11 @@ def parse(argv: list[str] | None = None, prog: str = "acpo-train"):
     return run, algo_config
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def stop_on_signals() -> dict[int, Any]:
-    """SIGINT and SIGTERM raise ``KeyboardInterrupt`` (explicitly: a background job of a
-    non-interactive shell starts with SIGINT ignored). Returns the previous handlers."""
-    return {
-        signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
-        signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate),
-    }
+    """SIGINT and SIGTERM stop training (:func:`acpo_learner.runner.interrupt`: they raise
+    ``KeyboardInterrupt``; explicitly, since a background job of a non-interactive shell
+    starts with SIGINT ignored). Returns the previous handlers."""
+    return {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 @contextlib.contextmanager
