@@ -1092,3 +1092,84 @@ def test_malformed_images_are_refused(change, match):
 def test_only_rgb8_frames_are_encoded(frame):
     with pytest.raises(codec.MessageError, match="uint8"):
         codec.encode_image(frame)
+
+
+# ------------------------------------------------------------------ messages encoded here
+IDS = {"learner": 2**62 + 5, "sha": 2**59 + 1, "attempt": 77, "node": 91}
+
+
+def _lockstep_messages(obs: np.ndarray) -> dict[str, tuple[bytes, object]]:
+    """Each small kind's raw message, with the decoder that reads it."""
+    action, logp = np.full((2, 2), 0.25, np.float32), np.array([-1.0, -2.5], np.float32)
+    return {
+        "observation": (
+            codec.encode_observation(obs, 41, 3, 1, 7, raw=True, **IDS),
+            lambda m: codec.decode_observation(m, 2, 3),
+        ),
+        "action": (
+            codec.encode_action(action, logp, 41, 3, 1, 7, raw=True, crc=123, **IDS),
+            lambda m: codec.decode_action(m, 2, 2),
+        ),
+        "resync": (codec.encode_resync(41, 3, 1, 7, raw=True, **IDS), codec.decode_resync),
+    }
+
+
+def test_a_message_encoded_here_decodes_as_its_copy_does_without_a_parse(monkeypatch):
+    obs = np.arange(6, dtype=np.float32).reshape(2, 3) / 7
+    parses = []
+    real = codec.cdr.unpack_float32_array
+    monkeypatch.setattr(codec.cdr, "unpack_float32_array", lambda *a: parses.append(1) or real(*a))
+    for kind, (buf, decode) in _lockstep_messages(obs).items():
+        assert codec.header_kind(buf) == codec.header_kind(bytes(bytearray(buf))) == kind
+        parses.clear()
+        here = decode(buf)
+        assert parses == []  # the encoder's own bytes object: not parsed again
+        there = decode(bytes(bytearray(buf)))  # another object with the same bytes
+        assert parses == [1]
+        here, there = ((x,) if isinstance(x, Header) else x for x in (here, there))
+        assert here[0] == there[0]  # the header
+        for a, b in zip(here[1:], there[1:], strict=True):
+            _same_bits(a, b)
+            assert a.shape == b.shape and not a.flags.writeable and not b.flags.writeable
+    obs[:] = 0  # the caller's buffer, written again: the message stays what was sent
+    buf, decode = _lockstep_messages(np.ones((2, 3), np.float32) / 3)["observation"]
+    buf2 = codec.encode_observation(obs, 42, 3, 1, 8, raw=True, **IDS)
+    obs[:] = 5
+    _same_bits(codec.decode_observation(buf2, 2, 3)[1], np.zeros((2, 3), np.float32))
+    _same_bits(decode(buf)[1], codec.decode_observation(bytes(bytearray(buf)), 2, 3)[1])
+
+
+def _error(decode, msg) -> str:
+    with pytest.raises(MessageError) as err:
+        decode(msg)
+    return str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("make", "decode"),
+    [
+        ("observation", lambda m: codec.decode_observation(m, 3, 3)),
+        ("observation", lambda m: codec.decode_observation(m, 2, 4)),
+        ("observation", codec.decode_reward),
+        ("action", lambda m: codec.decode_action(m, 2, 3)),
+        ("action", lambda m: codec.decode_observation(m)),
+        ("resync", lambda m: codec.decode_action(m)),
+    ],
+)
+def test_the_callers_expectations_are_checked_on_a_message_encoded_here(make, decode):
+    buf, _ = _lockstep_messages(np.zeros((2, 3), np.float32))[make]
+    assert _error(decode, buf) == _error(decode, bytes(bytearray(buf)))
+
+
+def test_values_and_headers_the_parser_refuses_are_refused_when_encoded_here():
+    obs = np.zeros((2, 3), np.float32)
+    obs[0, 1] = np.nan
+    buf = codec.encode_observation(obs, 1, 1, raw=True)
+    assert "field 'obs' has non-finite" in _error(codec.decode_observation, buf)
+    action = np.zeros((2, 2), np.float32)
+    buf = codec.encode_action(action, [0.0, np.inf], 1, 1, raw=True)
+    assert "field 'logp' has non-finite" in _error(codec.decode_action, buf)
+    for seq in (-1, 2**63):  # a header integer outside [0, 2**63)
+        buf = codec.encode_observation(np.zeros((2, 3), np.float32), seq, 1, raw=True)
+        copy = bytes(bytearray(buf))
+        assert _error(codec.decode_observation, buf) == _error(codec.decode_observation, copy)

@@ -26,6 +26,17 @@ Every ``decode_*`` either returns numpy arrays of the documented shapes or raise
 :class:`MessageError` naming the field: wrong schema version or kind, unknown or missing header
 keys, inconsistent layout, shapes other than the expected ones, non-finite values, flags other
 than 0/1, payloads that fail their sha256.
+
+**Messages this process just encoded.** A node linked in-process
+(:meth:`acpo_msgs_py.executor.LeanExecutor.deliver_in_process`) receives the very ``bytes``
+object its peer's ``encode_*(..., raw=True)`` returned. For each kind the last such small
+message is remembered with what it was made from (:data:`_RECENT`), and decoding that same
+object (``is``, not equality) takes the header and the array from there instead of parsing
+the bytes again: the parse of bytes our own packer wrote from them can only give them back.
+Every check that depends on what the caller expects (the kind, the axes' labels and sizes,
+the field widths) or on the values (finite, the observation's ``crc``) runs on both paths,
+and a header the parser would refuse (a negative or too large integer) is never remembered.
+Bytes that came through DDS are another object and take the full path.
 """
 
 from __future__ import annotations
@@ -188,6 +199,9 @@ def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> H
 def header_kind(msg: Any) -> str:
     """The ``kind=`` of an array message's label header (a message or its serialized bytes),
     unchecked ('' if there is none); the matching ``decode_*`` checks everything."""
+    for recent in tuple(_RECENT.values()):  # encoded here (module docstring)
+        if recent[0] is msg:
+            return recent[1].kind
     if isinstance(msg, _RAW):  # only the first label: the decoder parses the rest once
         label = cdr.first_label(msg)
     else:
@@ -225,12 +239,59 @@ def _encode_array(
     for label, size, stride in zip(axes, sizes, reversed(strides), strict=True):
         dims.append(cdr.Dim(label, int(size), stride))
     if raw:
-        return cdr.pack_float32_array(dims, data)
+        buf = cdr.pack_float32_array(dims, data)
+        if data.size <= RECENT_MAX_VALUES:
+            _remember(buf, header, dims, data)
+        return buf
     msg = Float32MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=d[0], size=d[1], stride=d[2]) for d in dims]
     msg.layout.data_offset = 0
     msg.data = array.array("f", data.tobytes())
     return msg
+
+
+#: Arrays of at most this many values are remembered as encoded (module docstring): the
+#: lock-step messages; not the transition chunks.
+RECENT_MAX_VALUES = 4096
+#: kind -> (the bytes last encoded, their header, a read-only copy of their data, axis labels)
+_RECENT: dict[str, tuple[bytes, Header, np.ndarray, tuple[str, ...]]] = {}
+
+
+def _remember(buf: bytes, header: Header, dims: list[cdr.Dim], data: np.ndarray) -> None:
+    values = tuple(int(v) for v in header[1:])
+    label = dims[0].label
+    if (
+        len(label) > MAX_LABEL
+        or " " in header.kind
+        or not all(0 <= v < _INT_LIMIT for v in values)
+        or any("\0" in str(d.label) for d in dims)
+    ):
+        _RECENT.pop(header.kind, None)  # the parser refuses it: decoding must say so
+        return
+    frozen = data.copy()  # ``data`` may be the caller's buffer, written again next step
+    frozen.flags.writeable = False  # as np.frombuffer's view of the bytes is
+    labels = tuple(str(d.label) for d in dims[1:])
+    _RECENT[header.kind] = (buf, Header(header.kind, *values), frozen, labels)
+
+
+def _check_axes(
+    kind: str,
+    labels: Sequence[str],
+    sizes: Sequence[int],
+    axes: Sequence[str | None],
+    shape: Sequence[int | None],
+) -> None:
+    for i, (label, size, want_label, want_size) in enumerate(
+        zip(labels, sizes, axes, shape, strict=True), start=1
+    ):
+        if want_label is not None and label != want_label:
+            raise MessageError(
+                f"{kind}: layout.dim[{i}].label is {label[:40]!r}, not {want_label!r}"
+            )
+        if want_size is not None and size != want_size:
+            raise MessageError(
+                f"{kind}: layout.dim[{i}] ({label[:40]}) has size {size}, expected {want_size}"
+            )
 
 
 def _decode_array(
@@ -239,6 +300,15 @@ def _decode_array(
     """Check the layout against ``axes`` (None: any label, checked by the caller) and
     ``shape`` (None: any size); return the header, the array and the axis labels. ``msg`` is a
     ``Float32MultiArray`` or its serialized bytes (a ``raw=True`` subscription's)."""
+    recent = _RECENT.get(kind)
+    if recent is not None and recent[0] is msg:  # encoded here (module docstring)
+        _, header, data, labels = recent
+        if len(labels) != len(axes):
+            raise MessageError(
+                f"{kind}: layout.dim has {1 + len(labels)} entries, expected {1 + len(axes)}"
+            )
+        _check_axes(kind, labels, data.shape, axes, shape)
+        return header, data, list(labels)
     if isinstance(msg, _RAW):
         decoded = cdr.unpack_float32_array(msg, MessageError)
         dims, data_offset, data = decoded.dims, decoded.data_offset, decoded.data
@@ -259,17 +329,8 @@ def _decode_array(
     total = math.prod(sizes)
     if dims[0].size != 1 or dims[0].stride != total:
         raise MessageError(f"{kind}: layout.dim[0] must have size 1 and stride {total}")
-    for i, (d, label, want_label, want_size) in enumerate(
-        zip(dims[1:], labels, axes, shape, strict=True), start=1
-    ):
-        if want_label is not None and label != want_label:
-            raise MessageError(
-                f"{kind}: layout.dim[{i}].label is {label[:40]!r}, not {want_label!r}"
-            )
-        if want_size is not None and d.size != want_size:
-            raise MessageError(
-                f"{kind}: layout.dim[{i}] ({label[:40]}) has size {d.size}, expected {want_size}"
-            )
+    _check_axes(kind, labels, sizes, axes, shape)
+    for i, d in enumerate(dims[1:], start=1):
         if d.stride != math.prod(sizes[i - 1 :]):
             raise MessageError(f"{kind}: layout.dim[{i}].stride {d.stride} is not C-order")
     if data.size != total:
