@@ -452,3 +452,41 @@ def test_deliver_in_process_refuses_what_it_cannot_link(ctx):
     with pytest.raises(ValueError, match="is not"):
         executor.deliver_in_process(pub, raw)
     executor.shutdown()
+
+
+def test_deliveries_to_a_busy_callback_group_wait_in_order(ctx):
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+    from rclpy.task import Future
+
+    a = make_node(ctx, "a", start_parameter_services=False)
+    b = make_node(ctx, "b", start_parameter_services=False)
+    group = MutuallyExclusiveCallbackGroup()
+    release = Future()
+    held: list[str] = []
+
+    async def hold_the_group():  # a coroutine of the group, pending until ``release``
+        if not held:
+            held.append("held")
+            await release
+            held.append("released")
+
+    b.create_timer(0.01, hold_the_group, callback_group=group)
+    ping = a.create_publisher(Int32, "ping", QOS)
+    got: list[int] = []
+    sub = b.create_subscription(
+        Int32, "ping", lambda d: got.append(_value(d)), QOS, raw=True, callback_group=group
+    )
+    executor = LeanExecutor(context=ctx[0])
+    for node in (a, b):
+        executor.add_node(node)
+    executor.deliver_in_process(ping, sub)
+    spin_until(executor, lambda: held == ["held"])
+    for i in (1, 2, 3):
+        ping.publish(_int_bytes(i))
+    for _ in range(20):
+        executor.spin_once(timeout_sec=0.01)
+    assert got == []  # the group is busy: nothing delivered, nothing dropped
+    release.set_result(None)
+    spin_until(executor, lambda: len(got) == 3)
+    assert got == [1, 2, 3] and held == ["held", "released"]
+    executor.shutdown()

@@ -536,7 +536,8 @@ class _Route:
 
 class _LocalDelivery:
     """One in-process message (its serialized bytes) for a linked subscription's callback,
-    called in its callback group like :class:`_DirectTake` (a busy group: queued again)."""
+    called in its callback group like :class:`_DirectTake` (a busy group: first in the
+    queue again, so that a subscription's messages keep their order)."""
 
     __slots__ = ("_error", "msg", "node", "route", "sub")
 
@@ -554,7 +555,9 @@ class _LocalDelivery:
             return
         group = sub.callback_group
         if not group.beginning_execution(sub):
-            self.route.executor._local.append((self, sub, self.node))
+            executor = self.route.executor
+            executor._local.appendleft((self, sub, self.node))
+            executor._poll_due = 0  # serve the wait set (the task that holds the group)
             return
         try:
             sub.callback(self.msg)
