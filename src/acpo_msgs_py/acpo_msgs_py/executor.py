@@ -534,16 +534,32 @@ class _Route:
         self.publish_dds(msg)
 
 
-class _LocalDelivery:
+class _Served:
+    """A handler the spin loop calls, with the Task-like ``exception()``/``result()`` it
+    reads afterwards."""
+
+    __slots__ = ("_error",)
+
+    def __init__(self) -> None:
+        self._error: BaseException | None = None
+
+    def exception(self) -> BaseException | None:
+        return self._error
+
+    def result(self) -> None:
+        return None
+
+
+class _LocalDelivery(_Served):
     """One in-process message (its serialized bytes) for a linked subscription's callback,
     called in its callback group like :class:`_DirectTake` (a busy group: first in the
     queue again, so that a subscription's messages keep their order)."""
 
-    __slots__ = ("_error", "msg", "node", "route", "sub")
+    __slots__ = ("msg", "node", "route", "sub")
 
     def __init__(self, route: _Route, sub: Any, node: Any, msg: bytes) -> None:
+        super().__init__()
         self.route, self.sub, self.node, self.msg = route, sub, node, msg
-        self._error: BaseException | None = None
 
     def __call__(self) -> None:
         sub = self.sub
@@ -566,23 +582,17 @@ class _LocalDelivery:
         finally:
             group.ending_execution(sub)
 
-    def exception(self) -> BaseException | None:
-        return self._error
 
-    def result(self) -> None:
-        return None
-
-
-class _DirectTake:
+class _DirectTake(_Served):
     """Take one message from a subscription and call its (plain) callback, now, in its
-    callback group, with the Task-like ``exception()``/``result()`` the spin loop reads."""
+    callback group."""
 
-    __slots__ = ("_error", "echoes", "sub")
+    __slots__ = ("echoes", "sub")
 
     def __init__(self, sub: Any, echoes: deque[bytes] | None = None) -> None:
+        super().__init__()
         self.sub = sub
         self.echoes = echoes  # a linked subscription's messages that came in-process already
-        self._error: BaseException | None = None
 
     def __call__(self) -> None:
         sub = self.sub
@@ -605,12 +615,6 @@ class _DirectTake:
             self._error = error
         finally:
             group.ending_execution(sub)
-
-    def exception(self) -> BaseException | None:
-        return self._error
-
-    def result(self) -> None:
-        return None
 
 
 def make_executor(context: Any = None) -> SingleThreadedExecutor:
