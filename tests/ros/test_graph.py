@@ -14,6 +14,7 @@ import itertools
 import numpy as np
 import pytest
 import rclpy
+from lifecycle_msgs.msg import Transition
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
@@ -98,6 +99,90 @@ def test_composed_graph_reproduces_the_offline_runner(tmp_path, context, monkeyp
     # The run directory is the offline runner's: same metrics file, resumable checkpoints.
     assert [r["epoch"] for r in read_metrics(tmp_path / "graph")] == [1, 2]
     assert offline[-1]["policy/behaviour_logp_gap"] < 1e-5
+
+
+class SimPauser:
+    """Reads ``sim/observation`` (a reader outside the linked pair) and, at step 100 of
+    epoch 1, pauses the sim through its lifecycle service for half a second, as a lifecycle
+    manager would: deactivate, then activate."""
+
+    def __init__(self, node, namespace: str) -> None:
+        from lifecycle_msgs.srv import ChangeState
+
+        self.node, self.steps, self.results = node, [], []
+        self.counters: dict[str, dict[str, str]] = {}  # the last status of each node
+        self.client = node.create_client(ChangeState, f"{namespace}/sim_node/change_state")
+        self.request = ChangeState.Request
+        node.create_subscription(
+            codec.message_class(TOPICS["diagnostics"].msg_type),
+            TOPICS["diagnostics"].name,
+            lambda msg: self.counters.update(
+                {s.name.rsplit("/", 1)[-1]: s.values for s in codec.decode_status(msg)}
+            ),
+            qos_for("diagnostics"),
+        )
+        node.create_subscription(
+            codec.message_class(TOPICS["observation"].msg_type),
+            resolve("observation", namespace),
+            self._on_observation,
+            qos_for("observation"),
+        )
+
+    def _on_observation(self, msg) -> None:
+        header, _ = codec.decode_observation(msg)
+        self.steps.append((header.policy, header.step))
+        if header.policy == 1 and header.step >= 100 and not self.results:
+            self.results.append("pausing")
+            self._change(Transition.TRANSITION_DEACTIVATE, then=self._resume)
+
+    def _resume(self) -> None:
+        self.node.create_timer(0.5, self._activate_once)
+
+    def _activate_once(self) -> None:
+        if len(self.results) == 2:
+            self._change(Transition.TRANSITION_ACTIVATE, then=lambda: None)
+
+    def _change(self, transition_id: int, then) -> None:
+        request = self.request()
+        request.transition.id = transition_id
+
+        def done(future) -> None:
+            self.results.append(future.result().success)
+            then()
+
+        self.client.call_async(request).add_done_callback(done)
+
+
+def test_a_lifecycle_pause_of_the_linked_sim_with_a_reader_changes_nothing(tmp_path, context):
+    """The linked pair with an outside reader (its messages go to DDS too, and their copies
+    back to the linked subscriptions are dropped) and a sim paused mid-epoch by its lifecycle
+    service: the run is the offline runner's, and the reader saw every step once."""
+    import threading
+
+    cfg = small_config(steps_per_epoch=4000, total_steps=8000, update_iters=1)
+    offline = train(run_config(tmp_path / "offline"), cfg)
+    node = rclpy.create_node("pauser", context=context)
+    pauser = SimPauser(node, "/pause")
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        graph = run_stack(run_config(tmp_path / "graph"), cfg, "/pause", context, timeout_sec=180)
+    finally:
+        executor.shutdown()
+        thread.join(timeout=5)
+        node.destroy_node()
+    assert pauser.results == ["pausing", True, True]  # deactivated, then activated
+    assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
+    every = [(v, s) for v in range(2) for s in range(1000)]
+    assert sorted(set(pauser.steps)) == every  # a re-sent observation may repeat one
+    # Each message reached its linked subscription once: DDS's copies were dropped, not
+    # answered again (the executor) or refused as stale (the sim).
+    sim, acting = pauser.counters["sim_node"], pauser.counters["policy_executor"]
+    assert int(sim["actions_stale"]) == 0 and int(acting["actions_resent"]) <= 1
+    assert int(acting["obs_stale"]) == int(acting["obs_conflict"]) == 0, acting
+    assert int(acting["actions_published"]) > 1000
 
 
 class Rogue:
