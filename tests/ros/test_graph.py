@@ -9,7 +9,10 @@ reorders and mixes nothing.
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
+import threading
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -101,6 +104,21 @@ def test_composed_graph_reproduces_the_offline_runner(tmp_path, context, monkeyp
     assert offline[-1]["policy/behaviour_logp_gap"] < 1e-5
 
 
+@contextlib.contextmanager
+def spinning_beside(node, context) -> Iterator[None]:
+    """``node`` on an executor thread of its own for the block, then destroyed."""
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        executor.shutdown()
+        thread.join(timeout=5)
+        node.destroy_node()
+
+
 class SimPauser:
     """Reads ``sim/observation`` (a reader outside the linked pair) and, at step 100 of
     epoch 1, pauses the sim through its lifecycle service for half a second, as a lifecycle
@@ -157,22 +175,12 @@ def test_a_lifecycle_pause_of_the_linked_sim_with_a_reader_changes_nothing(tmp_p
     """The linked pair with an outside reader (its messages go to DDS too, and their copies
     back to the linked subscriptions are dropped) and a sim paused mid-epoch by its lifecycle
     service: the run is the offline runner's, and the reader saw every step once."""
-    import threading
-
     cfg = small_config(steps_per_epoch=4000, total_steps=8000, update_iters=1)
     offline = train(run_config(tmp_path / "offline"), cfg)
     node = rclpy.create_node("pauser", context=context)
     pauser = SimPauser(node, "/pause")
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    try:
+    with spinning_beside(node, context):
         graph = run_stack(run_config(tmp_path / "graph"), cfg, "/pause", context, timeout_sec=180)
-    finally:
-        executor.shutdown()
-        thread.join(timeout=5)
-        node.destroy_node()
     assert pauser.results == ["pausing", True, True]  # deactivated, then activated
     assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
     every = [(v, s) for v in range(2) for s in range(1000)]
@@ -255,21 +263,10 @@ def test_rogue_publisher_changes_nothing(tmp_path, context):
     offline = train(run_config(tmp_path / "offline"), cfg)
     rogue_node = rclpy.create_node("rogue", context=context)
     rogue = Rogue(rogue_node, "/rogue_ns")
-    # The rogue's timer runs on its own executor thread beside the stack.
-    import threading
-
-    rogue_exec = SingleThreadedExecutor(context=context)
-    rogue_exec.add_node(rogue_node)
-    thread = threading.Thread(target=rogue_exec.spin, daemon=True)
-    thread.start()
-    try:
+    with spinning_beside(rogue_node, context):  # the rogue's timer, beside the stack
         graph = run_stack(
             run_config(tmp_path / "graph"), cfg, "/rogue_ns", context, timeout_sec=180
         )
-    finally:
-        rogue_exec.shutdown()
-        thread.join(timeout=5)
-        rogue_node.destroy_node()
     assert rogue.sent > 10
     assert_same_run(offline, graph, tmp_path / "offline", tmp_path / "graph")
     counted = sum(
