@@ -67,7 +67,8 @@ def _field_type(cls: type, f: dataclasses.Field) -> Any:
     return typing.get_type_hints(cls)[f.name]
 
 
-def _parse_bool(text: str) -> bool:
+def parse_bool(text: str) -> bool:
+    """``1 true yes on`` / ``0 false no off`` (any case), as every boolean flag reads them."""
     lowered = text.lower()
     if lowered in ("1", "true", "yes", "on"):
         return True
@@ -93,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str = "") 
             (item_type, *_) = typing.get_args(hint)
             kwargs.update(type=item_type, nargs="+")
         elif hint is bool:
-            kwargs.update(type=_parse_bool, metavar="BOOL")
+            kwargs.update(type=parse_bool, metavar="BOOL")
         else:
             kwargs.update(type=hint)
         if f.metadata.get("choices"):

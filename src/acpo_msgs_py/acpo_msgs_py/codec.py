@@ -29,14 +29,15 @@ than 0/1, payloads that fail their sha256.
 
 **Messages this process just encoded.** A node linked in-process
 (:meth:`acpo_msgs_py.executor.LeanExecutor.deliver_in_process`) receives the very ``bytes``
-object its peer's ``encode_*(..., raw=True)`` returned. For each kind the last such small
-message is remembered with what it was made from (:data:`_RECENT`), and decoding that same
-object (``is``, not equality) takes the header and the array from there instead of parsing
-the bytes again: the parse of bytes our own packer wrote from them can only give them back.
-Every check that depends on what the caller expects (the kind, the axes' labels and sizes,
-the field widths) or on the values (finite, the observation's ``crc``) runs on both paths,
-and a header the parser would refuse (a negative or too large integer) is never remembered.
-Bytes that came through DDS are another object and take the full path.
+object its peer's ``encode_*(..., raw=True)`` returned. For each kind the last such
+message is remembered with the header and layout it was packed from (:data:`_RECENT`), and
+decoding that same object (``is``, not equality) takes them from there instead of parsing
+the bytes again (the parse of bytes our own packer wrote can only give them back); the data
+is then the same read-only view of the bytes' payload that the parser returns. Every check
+that depends on what the caller expects (the kind, the axes' labels and sizes, the field
+widths) or on the values (finite, the observation's ``crc``) runs on both paths, and a header
+the parser would refuse (a negative or too large integer) takes the full path, which says
+so. Bytes that came through DDS are another object and take the full path too.
 """
 
 from __future__ import annotations
@@ -199,9 +200,9 @@ def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> H
 def header_kind(msg: Any) -> str:
     """The ``kind=`` of an array message's label header (a message or its serialized bytes),
     unchecked ('' if there is none); the matching ``decode_*`` checks everything."""
-    for recent in tuple(_RECENT.values()):  # encoded here (module docstring)
-        if recent[0] is msg:
-            return recent[1].kind
+    for buf, header, _ in tuple(_RECENT.values()):  # encoded here (module docstring)
+        if buf is msg:
+            return header.kind
     if isinstance(msg, _RAW):  # only the first label: the decoder parses the rest once
         label = cdr.first_label(msg)
     else:
@@ -240,8 +241,7 @@ def _encode_array(
         dims.append(cdr.Dim(label, int(size), stride))
     if raw:
         buf = cdr.pack_float32_array(dims, data)
-        if data.size <= RECENT_MAX_VALUES:
-            _remember(buf, header, dims, data)
+        _RECENT[header.kind] = (buf, header, dims)  # module docstring
         return buf
     msg = Float32MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=d[0], size=d[1], stride=d[2]) for d in dims]
@@ -250,28 +250,37 @@ def _encode_array(
     return msg
 
 
-#: Arrays of at most this many values are remembered as encoded (module docstring): the
-#: lock-step messages; not the transition chunks.
-RECENT_MAX_VALUES = 4096
-#: kind -> (the bytes last encoded, their header, a read-only copy of their data, axis labels)
-_RECENT: dict[str, tuple[bytes, Header, np.ndarray, tuple[str, ...]]] = {}
+#: kind -> (the raw message last encoded, the header and the layout it was packed from)
+_RECENT: dict[str, tuple[bytes, Header, list[cdr.Dim]]] = {}
 
 
-def _remember(buf: bytes, header: Header, dims: list[cdr.Dim], data: np.ndarray) -> None:
-    values = tuple(int(v) for v in header[1:])
-    label = dims[0].label
+def _recalled(
+    msg: Any, kind: str, axes: Sequence[str | None], shape: Sequence[int | None]
+) -> tuple[Header, np.ndarray, list[str]] | None:
+    """``_decode_array`` of the last ``kind`` this process encoded, if ``msg`` is that very
+    object and its header is one the parser accepts (else None: the full path)."""
+    recent = _RECENT.get(kind)
+    if recent is None or recent[0] is not msg:
+        return None
+    buf, header, dims = recent
+    values = [int(v) for v in header[1:]]
     if (
-        len(label) > MAX_LABEL
+        len(dims[0].label) > MAX_LABEL
         or " " in header.kind
         or not all(0 <= v < _INT_LIMIT for v in values)
         or any("\0" in str(d.label) for d in dims)
     ):
-        _RECENT.pop(header.kind, None)  # the parser refuses it: decoding must say so
-        return
-    frozen = data.copy()  # ``data`` may be the caller's buffer, written again next step
-    frozen.flags.writeable = False  # as np.frombuffer's view of the bytes is
-    labels = tuple(str(d.label) for d in dims[1:])
-    _RECENT[header.kind] = (buf, Header(header.kind, *values), frozen, labels)
+        return None
+    labels = [str(d.label) for d in dims[1:]]
+    sizes = [int(d.size) for d in dims[1:]]
+    if len(labels) != len(axes):
+        raise MessageError(
+            f"{kind}: layout.dim has {1 + len(labels)} entries, expected {1 + len(axes)}"
+        )
+    _check_axes(kind, labels, sizes, axes, shape)
+    total = math.prod(sizes)  # the payload ends the message (cdr.pack_float32_array)
+    data = np.frombuffer(buf, dtype="<f4", count=total, offset=len(buf) - 4 * total)
+    return Header(kind, *values), data.reshape(sizes), labels
 
 
 def _check_axes(
@@ -300,15 +309,9 @@ def _decode_array(
     """Check the layout against ``axes`` (None: any label, checked by the caller) and
     ``shape`` (None: any size); return the header, the array and the axis labels. ``msg`` is a
     ``Float32MultiArray`` or its serialized bytes (a ``raw=True`` subscription's)."""
-    recent = _RECENT.get(kind)
-    if recent is not None and recent[0] is msg:  # encoded here (module docstring)
-        _, header, data, labels = recent
-        if len(labels) != len(axes):
-            raise MessageError(
-                f"{kind}: layout.dim has {1 + len(labels)} entries, expected {1 + len(axes)}"
-            )
-        _check_axes(kind, labels, data.shape, axes, shape)
-        return header, data, list(labels)
+    recalled = _recalled(msg, kind, axes, shape)  # encoded here (module docstring)
+    if recalled is not None:
+        return recalled
     if isinstance(msg, _RAW):
         decoded = cdr.unpack_float32_array(msg, MessageError)
         dims, data_offset, data = decoded.dims, decoded.data_offset, decoded.data

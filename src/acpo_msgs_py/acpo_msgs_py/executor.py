@@ -115,7 +115,6 @@ class _Plan:
         # Subscriptions served directly: a plain-function callback (not a coroutine).
         self.direct: set[int] = set()
         self.polled: list[tuple[Any, Any]] = []  # the waitables in this turn's wait set
-        self.linked: list[Any] = []  # subscriptions fed in-process: polled with the cold
         self.cold = False  # whether this turn's wait set holds the cold entities
         self.cold_due = 0  # time.monotonic_ns() of the next turn that holds them
         count = NumberOfEntities()
@@ -167,6 +166,7 @@ class _Plan:
             self.stack.close()
             raise
         self.not_events = [w for w in self.waitables if not isinstance(w[0], EventHandler)]
+        # Subscriptions fed in-process wait with the cold entities; the others on every turn.
         self.hot = [sub for sub, _ in self.subs if id(sub) not in executor._echoes]
         self.linked = [sub for sub, _ in self.subs if id(sub) in executor._echoes]
         for sub, _ in self.subs:
@@ -379,14 +379,17 @@ class LeanExecutor(SingleThreadedExecutor):
             if route.node not in nodes or route.publisher not in route.node.publishers:
                 self._unlink(route)
                 continue
-            for target in list(route.targets):
-                sub, node, _ = target
+            for sub, node, _ in list(route.targets):
                 if node not in nodes or sub not in node.subscriptions:
-                    route.targets.remove(target)
-                    self._echoes.pop(id(sub), None)
-                    self._drop_plan()
-            if not route.targets:
-                self._unlink(route)
+                    self._unlink_target(route, sub)
+
+    def _unlink_target(self, route: _Route, sub: Any) -> None:
+        """Take ``sub`` off ``route`` (and the route off its publisher once it feeds none)."""
+        route.targets[:] = [t for t in route.targets if t[0] is not sub]
+        self._echoes.pop(id(sub), None)
+        self._drop_plan()
+        if not route.targets and route in self._routes:
+            self._unlink(route)
 
     def _unlink(self, route: _Route) -> None:
         self._routes.remove(route)
@@ -525,12 +528,7 @@ class _Route:
 
     def lost(self, sub: Any, msg: bytes) -> None:
         """``sub`` was destroyed with ``msg`` on its way: unlink it, send ``msg`` by DDS."""
-        for target in [t for t in self.targets if t[0] is sub]:
-            self.targets.remove(target)
-            self.executor._echoes.pop(id(sub), None)
-        if not self.targets and self in self.executor._routes:
-            self.executor._unlink(self)
-        self.executor._drop_plan()
+        self.executor._unlink_target(self, sub)
         self.publish_dds(msg)
 
 

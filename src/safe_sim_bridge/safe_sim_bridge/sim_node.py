@@ -146,7 +146,8 @@ class SimNode(LifecycleNode):
             self._pubs[key] = self.create_lifecycle_publisher(
                 msg_type, TOPICS[key].name, qos_for(key), **events
             )
-            self._readers[key] = ReaderCount(self._pubs[key])
+            if key in ("reward", "cost"):
+                self._readers[key] = ReaderCount(self._pubs[key])
         self._status_pub = self.create_publisher(
             codec.message_class(TOPICS["diagnostics"].msg_type),
             TOPICS["diagnostics"].name,

@@ -181,10 +181,10 @@ def run_stack(
 
 def in_process_default() -> bool:
     """``ACPO_IN_PROCESS`` (default on): whether ``acpo-stack`` links its lock-step pair."""
-    value = os.environ.get("ACPO_IN_PROCESS", "1").strip().lower()
-    if value not in ("0", "1", "false", "true", "off", "on", "no", "yes"):
-        raise ValueError(f"ACPO_IN_PROCESS={value!r}: expected 0 or 1")
-    return value in ("1", "true", "on", "yes")
+    try:
+        return config_lib.parse_bool(os.environ.get("ACPO_IN_PROCESS", "1").strip())
+    except argparse.ArgumentTypeError as error:
+        raise ValueError(f"ACPO_IN_PROCESS: {error}") from None
 
 
 def record_path(value: str | None, run_dir: str) -> Path | None:
