@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from acpo_learner.algos import get_algorithm, on_policy_core
 from acpo_learner.algos.acpo import ACPO, ACPOConfig
 from acpo_learner.core.buffer import RolloutBuffer, Transition
 from acpo_learner.core.episodes import EpisodeWindow
@@ -315,3 +316,17 @@ def test_updates_flush_denormals_and_restore_the_mode_afterwards():
     assert denormal_product() != 0.0
     assert probe.update()["product"] == 0.0  # flushed during the update
     assert denormal_product() != 0.0  # and the rollout's mode is back
+
+
+@pytest.mark.parametrize("rows", [on_policy_core.EVAL_BLOCK_ROWS * 2 + 517, 300])
+def test_the_actor_on_a_batch_in_blocks_is_the_actor_on_it_at_once(rows):
+    """Bit for bit: a row's mean depends on that row alone, and no block is a handful of
+    rows."""
+    cls = get_algorithm("ppo_lag")
+    algo = cls(cls.config_class(steps_per_epoch=64, total_steps=64), 17, 6, 1, 1, seed=3)
+    obs = torch.randn(rows, 17, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        mean, log_std = algo.core.actor(obs)
+    blocked_mean, blocked_log_std = algo.core.actor_on(obs)
+    assert torch.equal(blocked_mean, mean)
+    assert torch.equal(blocked_log_std, log_std)

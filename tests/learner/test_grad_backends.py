@@ -266,3 +266,25 @@ def test_python_signal_handlers_may_run_during_compiled_steps():
     assert algo.core.grad_backend == "compiled"
     assert [r["policy/passes"] for r in records] == [3.0, 3.0]
     assert len(calls) > 100
+
+
+def test_the_compiled_step_skips_dynamos_guard_profile(monkeypatch):
+    """torch 2.13 times every new program's guards after writing a buffer of the last-level
+    cache's size (32 MB on a 32 MiB L3: the process's peak RSS). The compiled step builds
+    and checks its guards without that profile; the function is put back afterwards."""
+    import torch._dynamo.guards as guards
+
+    calls = []
+
+    def counting(*args):
+        calls.append(args)
+        return 0.0
+
+    monkeypatch.setattr(guards, "profile_guard_manager", counting)
+    torch._dynamo.reset()
+    torch.compile(lambda x: x * 2.0 + 1.0, fullgraph=True)(torch.ones(3))
+    assert calls, "torch no longer profiles its guards here: the workaround can go"
+    calls.clear()
+    _compiled("ppo_lag", epochs=1)
+    assert calls == []
+    assert guards.profile_guard_manager is counting

@@ -46,7 +46,7 @@ import numpy as np
 from acpo_learner import config as config_lib
 from acpo_learner.algos import Algorithm, OnPolicyConfig, get_algorithm
 from acpo_learner.config import ConfigError, option, validate
-from acpo_learner.core import checkpoint
+from acpo_learner.core import checkpoint, heap
 from acpo_learner.core.buffer import Transition
 from acpo_learner.core.checkpoint import CheckpointError
 
@@ -501,6 +501,7 @@ class TrainingSession:
     def __init__(self, run: RunConfig, algo_config: OnPolicyConfig, spec: TaskSpec) -> None:
         self.run, self.spec = run, spec
         self.run_dir = Path(run.run_dir)
+        heap.return_large_blocks()  # a training process: its freed batches go back
         try:
             self.algo = build_algorithm(
                 run, algo_config, spec.obs_dim, spec.act_dim, spec.num_costs

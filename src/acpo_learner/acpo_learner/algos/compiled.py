@@ -20,6 +20,7 @@ values (ACPO's shift, a multiplier) are tensor inputs, so an epoch never recompi
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -34,6 +35,7 @@ import torch
 
 from acpo_learner.algos.batch import Batch, PolicyEval
 from acpo_learner.algos.losses import PolicyLoss
+from acpo_learner.core import heap
 from acpo_learner.core.networks import gaussian_entropy, gaussian_log_prob
 
 if TYPE_CHECKING:  # on_policy_core imports this module
@@ -308,20 +310,47 @@ class CompiledStep:
         (measured: a truncated ``.so``, "file too short", left by two processes compiling the
         same program at once), which every later process would load again: if loading one
         fails, it is removed and the step compiled once more."""
-        try:
-            return self._step(*args)
-        except Exception as error:
-            damaged = _damaged_library(error)
-            if damaged is None:
-                raise
-            LOGGER.warning(
-                "torch.compile: the inductor cache holds a damaged library (%s); removing "
-                "it and compiling again",
-                _summary(error),
-            )
-            damaged.unlink(missing_ok=True)
-            torch._dynamo.reset()
-            return self._step(*args)
+        with _unprofiled_guards():
+            try:
+                return self._step(*args)
+            except Exception as error:
+                damaged = _damaged_library(error)
+                if damaged is None:
+                    raise
+                LOGGER.warning(
+                    "torch.compile: the inductor cache holds a damaged library (%s); removing "
+                    "it and compiling again",
+                    _summary(error),
+                )
+                damaged.unlink(missing_ok=True)
+                torch._dynamo.reset()
+                return self._step(*args)
+            finally:
+                heap.release_free()  # what the compilation freed
+
+
+@contextlib.contextmanager
+def _unprofiled_guards() -> Iterator[None]:
+    """Dynamo without its guard-latency profile. After building a program's guards, torch
+    2.13 times one evaluation of them, for a log line and a compile metric, after evicting the
+    CPU caches by writing a buffer of the last-level cache's size: 32 MB on a 32 MiB L3, the
+    training process's peak resident set (``bench/RESULTS.md``). The guards themselves are
+    built and checked as before; a torch without the function is left as it is."""
+    import torch._dynamo.guards as guards
+
+    profile = getattr(guards, "profile_guard_manager", None)
+    if profile is None:
+        yield
+        return
+    guards.profile_guard_manager = _no_profile
+    try:
+        yield
+    finally:
+        guards.profile_guard_manager = profile
+
+
+def _no_profile(*_args: object, **_kwargs: object) -> float:
+    return 0.0
 
 
 def _damaged_library(error: Exception) -> Path | None:

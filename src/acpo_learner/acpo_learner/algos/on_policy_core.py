@@ -47,7 +47,8 @@ LOGGER = logging.getLogger("acpo_learner")
 
 #: Rows per block when the critics evaluate the epoch's observations in
 #: :meth:`OnPolicyCore.prepare_batch` (2 heads × 4 096 × 64 floats: 2 MiB per layer,
-#: against 20 MiB for HalfCheetah's 40 000 observations at once).
+#: against 20 MiB for HalfCheetah's 40 000 observations at once), and when the actor
+#: evaluates the batch (:meth:`OnPolicyCore.actor_on`).
 EVAL_BLOCK_ROWS = 4096
 
 
@@ -184,7 +185,7 @@ class OnPolicyCore:
         if cfg.center_cost_adv:
             adv_c = adv_c - adv_c.mean(axis=0)
         act = torch.from_numpy(np.ascontiguousarray(buf.action.reshape(t * n, -1)))
-        mean_old, log_std_old = self.actor(obs)
+        mean_old, log_std_old = self.actor_on(obs)
         logp_old = gaussian_log_prob(act, mean_old, log_std_old)
         # Acting and learning must use the same policy: a gap here means stale transitions.
         logp_rollout = torch.from_numpy(buf.logp.reshape(-1).copy())
@@ -202,16 +203,24 @@ class OnPolicyCore:
         return batch, stats
 
     @torch.no_grad()
+    def actor_on(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's ``(mean, log_std)`` on a whole batch of states, no gradient, in blocks
+        of :data:`EVAL_BLOCK_ROWS` rows as the critics' values in :meth:`prepare_batch`: the
+        same values, without the whole batch's hidden activations at once."""
+        mean = torch.cat([self.actor.mean_net(x) for x in obs.split(EVAL_BLOCK_ROWS)])
+        return mean, self.actor.log_std
+
+    @torch.no_grad()
     def evaluate(self, batch: Batch) -> PolicyEval:
         """The current policy on the whole batch (no gradient)."""
-        mean, log_std = self.actor(batch.obs)
+        mean, log_std = self.actor_on(batch.obs)
         logp = gaussian_log_prob(batch.act, mean, log_std)
         return PolicyEval(logp, torch.exp(logp - batch.logp_old), mean, log_std)
 
     @torch.no_grad()
     def kl_old_new(self, batch: Batch) -> float:
         """KL_D: mean over states of KL(pi_old || pi_theta), summed over action dims (§1.1)."""
-        mean, log_std = self.actor(batch.obs)
+        mean, log_std = self.actor_on(batch.obs)
         return float(gaussian_kl(batch.mean_old, batch.log_std_old, mean, log_std).mean())
 
     # ---------------------------------------------------------------- the update loop
