@@ -310,7 +310,7 @@ class CompiledStep:
         (measured: a truncated ``.so``, "file too short", left by two processes compiling the
         same program at once), which every later process would load again: if loading one
         fails, it is removed and the step compiled once more."""
-        with _unprofiled_guards():
+        with heap.compiling(), _unprofiled_guards():
             try:
                 return self._step(*args)
             except Exception as error:
@@ -325,8 +325,6 @@ class CompiledStep:
                 damaged.unlink(missing_ok=True)
                 torch._dynamo.reset()
                 return self._step(*args)
-            finally:
-                heap.release_free()  # what the compilation freed
 
 
 @contextlib.contextmanager
