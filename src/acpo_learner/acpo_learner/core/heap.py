@@ -10,7 +10,7 @@ A training process's resident set is mostly torch's and the compiler's, and what
   (20 000 rows of 64 floats: 5 MB) are mapped and unmapped, while the blocked evaluations'
   tensors (2048- and 4096-row blocks: 0.5-1 MiB) are reused from the heap. A threshold of
   256 KiB, measured, made each of those a fresh mapping, faulted in page by page, and CPO's
-  update 25-45 % slower (``bench/RESULTS.md``).
+  update ~40 % slower (``bench/RESULTS.md``, 2026-12-24).
 - ``torch.compile`` builds and frees tens of MB of Python objects and C++ buffers. While it
   runs (:func:`compiling`) the threshold is 256 KiB, so that what it frees goes back, and
   afterwards the heap's free pages are given back (``malloc_trim``) by :func:`release_free`.
