@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import copy
 import itertools
 import threading
 from collections.abc import Iterator
@@ -139,11 +140,17 @@ class SimPauser:
             ),
             qos_for("diagnostics"),
         )
+        # A reader of every step, spun by a thread of the stack's process: on a loaded machine
+        # (CI beside two training runs) it lagged more than the stream's depth of 10 behind and
+        # its history dropped 5 steps in a row. What this checks is that every step goes out to
+        # DDS, not how fast a starved reader takes, so its history holds a whole run.
+        everything = copy.copy(qos_for("observation"))
+        everything.depth = 4096
         node.create_subscription(
             codec.message_class(TOPICS["observation"].msg_type),
             resolve("observation", namespace),
             self._on_observation,
-            qos_for("observation"),
+            everything,
         )
 
     def _on_observation(self, msg) -> None:
