@@ -15,7 +15,7 @@ A training process's resident set is mostly torch's and the compiler's, and what
   runs (:func:`compiling`) the threshold is 256 KiB, so that what it frees goes back, and
   afterwards the heap's free pages are given back (``malloc_trim``) by :func:`release_free`.
 
-Neither changes a value the process computes. Elsewhere than glibc both do nothing.
+None of this changes a value the process computes. Elsewhere than glibc it does nothing.
 """
 
 from __future__ import annotations
