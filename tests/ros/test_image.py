@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import itertools
 import os
+import time
 
 import numpy as np
 import pytest
 import rclpy
+import rclpy.executors
 from test_graph import assert_same_run, run_config, small_config
 from test_record import recorded_run
 
@@ -25,7 +27,9 @@ from safe_sim_bridge.sim_node import SimNode
 
 NAMESPACE = f"/image_{os.getpid()}"
 WIDTH, HEIGHT = 64, 48
-IMAGES = {"image_period": 0.2, "image_width": WIDTH, "image_height": HEIGHT}
+# A frame costs ~30 ms to render on a CPU (OSMesa), the 2-epoch rollout ~0.1-0.3 s: at this
+# period several frames fall within each rollout, at different steps.
+IMAGES = {"image_period": 0.05, "image_width": WIDTH, "image_height": HEIGHT}
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +61,38 @@ def test_frames_are_rgb8_images_of_env_0_that_ros_tools_read(watched):
     topics = bag.metadata["rosbag2_bagfile_information"]["topics_with_message_count"]
     listed = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in topics}
     assert listed[topic] == "sensor_msgs/msg/Image"
+
+
+def test_images_wait_for_the_first_epoch_instead_of_turning_off(context):
+    """Brought up with no learner, the sim has no policy and so no scene yet: its image timer
+    fires and publishes nothing, and images stay on for the first epoch (once, a render
+    before the first reset failed and turned them off for the whole run)."""
+    node = SimNode(
+        parameter_overrides=[
+            rclpy.parameter.Parameter("task", value="SafetyHalfCheetahVelocity-v1"),
+            rclpy.parameter.Parameter("num_envs", value=2),
+            rclpy.parameter.Parameter("steps_per_epoch", value=200),
+            rclpy.parameter.Parameter("image_period", value=0.02),
+            rclpy.parameter.Parameter("image_width", value=WIDTH),
+            rclpy.parameter.Parameter("image_height", value=HEIGHT),
+        ],
+        namespace=NAMESPACE + "_early",
+        context=context,
+    )
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    try:
+        assert bring_up(node)
+        topic = resolve("image", NAMESPACE + "_early")
+        assert node.count_publishers(topic) == 1
+        executor.add_node(node)
+        deadline = time.monotonic() + 1.0  # 50 image periods
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+        assert not node.sim.env.ready
+        assert node.count_publishers(topic) == 1  # still on: nothing was rendered, nothing failed
+    finally:
+        executor.shutdown()
+        node.destroy_node()
 
 
 def test_a_task_that_cannot_render_is_refused_at_configure(context):

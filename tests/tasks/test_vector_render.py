@@ -3,6 +3,7 @@ rendering never changes what the vector computes."""
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 
@@ -51,3 +52,17 @@ def test_a_task_that_cannot_render_is_refused_with_its_name():
         VectorEnv("SafetyToyBudget-v0", 1, render_size=SIZE)
     with pytest.raises(ValueError, match="positive"):
         VectorEnv("SafetyPointGoal1-v0", 1, render_size=(0, 10))
+
+
+def test_env_0_renders_only_once_the_vector_has_a_state():
+    """Before ``reset_epoch`` there is no scene: ``ready`` says so, and rendering is refused
+    as stepping is (the sim node's image timer waits for ``ready``; tests/ros/test_image.py)."""
+    env = VectorEnv("SafetyHalfCheetahVelocity-v1", 1, render_size=SIZE)
+    try:
+        assert not env.ready
+        with pytest.raises(gymnasium.error.ResetNeeded, match="before reset_epoch"):
+            env.render_first()
+        env.reset_epoch(0)
+        assert env.ready and env.render_first().shape == (SIZE[1], SIZE[0], 3)
+    finally:
+        env.close()

@@ -447,8 +447,11 @@ class SimNode(LifecycleNode):
             )
 
     def _publish_image(self) -> None:
-        """Env 0's frame on ``sim/image``; a renderer that fails turns images off, once."""
+        """Env 0's frame on ``sim/image``; a renderer that fails turns images off, once.
+        Before the first epoch (no policy yet, so no reset) there is no scene: no frame."""
         sim = self.sim
+        if not sim.env.ready:
+            return
         try:
             frame = sim.env.render_first()
         except Exception as err:  # no GL here, say: the sim trains on without images

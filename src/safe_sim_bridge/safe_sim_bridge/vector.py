@@ -154,10 +154,19 @@ class VectorEnv:
             self._obs[i], _ = self.envs[i].reset()
             elapsed[i] = 0
 
+    @property
+    def ready(self) -> bool:
+        """Whether the envs have a state (:meth:`reset_epoch` has run): only then can the
+        vector step or env 0 render."""
+        return self._was_reset
+
     def render_first(self) -> np.ndarray:
-        """A frame ``(height, width, 3)`` uint8 of env 0 (``render_size`` must have been given)."""
+        """A frame ``(height, width, 3)`` uint8 of env 0 (``render_size`` must have been given,
+        and the vector reset: there is no scene before that)."""
         if self.render_size is None:
             raise ValueError(f"{self.task}: no render_size was given, env 0 does not render")
+        if not self._was_reset:
+            raise gymnasium.error.ResetNeeded("VectorEnv.render_first before reset_epoch")
         return self.envs[0].render()
 
     def close(self) -> None:
