@@ -134,12 +134,16 @@ def test_focops_omnisafe_mask_on_every_backend():
 @pytest.mark.parametrize("name", ["ppo_lag", "cpo"])
 def test_the_default_group_and_the_minibatches_left_over(name, monkeypatch):
     """The default steps per call, on an epoch of 5 full minibatches and a short one: a group
-    of 4, then the fifth and the short one alone (three programs). CPO's critics regress
-    without an actor step."""
+    of 4 compiled, then the fifth and the short one eagerly (one program, not three). CPO's
+    critics regress without an actor step."""
     monkeypatch.setattr(on_policy_core, "STEPS_PER_CALL", STEPS_PER_CALL)
     assert STEPS_PER_CALL == 4
-    hand = _train(name, "hand", steps=5 * 64 + 32)
-    _assert_same_run(hand, _compiled(name, steps=5 * 64 + 32), rtol=2e-4, atol=2e-5)
+    bs = get_algorithm(name).config_class().batch_size  # CPO's critics: 128
+    hand = _train(name, "hand", steps=5 * bs + 32)
+    compiled = _compiled(name, steps=5 * bs + 32)
+    _assert_same_run(hand, compiled, rtol=2e-4, atol=2e-5)
+    (step,) = compiled[0].core._compiled.values()
+    assert step.verified == {(4, bs)}  # the leftovers compiled nothing
 
 
 def test_minibatch_groups_keep_the_order_and_the_sizes():

@@ -13,9 +13,10 @@ Numerically the result equals the eager backends' to float rounding (the fused k
 another order); ``tests/learner/test_grad_backends.py`` compares whole updates.
 
 One call runs :data:`STEPS_PER_CALL` consecutive minibatch steps of a pass, unrolled. The
-program is specialised on the group's shape (the minibatches left over at the end of a pass
-run one per call, giving up to two more programs) and on the static configuration; per-epoch
-values (ACPO's shift, a multiplier) are tensor inputs, so an epoch never recompiles.
+program is specialised on the group's shape and on the static configuration; per-epoch values
+(ACPO's shift, a multiplier) are tensor inputs, so an epoch never recompiles. The minibatches
+left over at the end of a pass (fewer than a group, or its short last one) run eagerly on the
+same reference loss (``OnPolicyCore.policy_loop``): a learner compiles one program.
 """
 
 from __future__ import annotations
@@ -67,8 +68,7 @@ STEPS_PER_CALL = 4
 
 def minibatch_groups(minibatches: Iterable[Batch], size: int) -> Iterator[tuple[Batch, ...]]:
     """Consecutive minibatches in groups of ``size`` of equal rows; those left over (the last,
-    shorter minibatch of a pass, or fewer than ``size`` full ones) one at a time. So a pass
-    needs at most three programs: ``size`` full minibatches, one full, one short."""
+    shorter minibatch of a pass, or fewer than ``size`` full ones) one at a time."""
     pending: list[Batch] = []
     for mb in minibatches:
         if pending and mb.size != pending[0].size:

@@ -258,7 +258,11 @@ class OnPolicyCore:
             pass_consts = tuple(consts() if callable(consts) else consts)
             step_loss = actor_loss
             if isinstance(actor_loss, PolicyLoss):
-                step_loss = actor_loss.eager(self.grad_backend, pass_consts)
+                # With the compiled step, the minibatches left over run eagerly on the same
+                # reference loss (autograd), so that the names of its statistics and their
+                # order are the compiled program's.
+                eager = "autograd" if compiled is not None else self.grad_backend
+                step_loss = actor_loss.eager(eager, pass_consts)
             shuffled = batch.select(torch.randperm(size, generator=self.shuffle_generator))
             # Dynamo checks each call's guards (no skip_guard_eval_unsafe stance after the first
             # pass: it costs nothing measurable, and under it any Python signal handler that
@@ -266,7 +270,11 @@ class OnPolicyCore:
             per_call = 1 if compiled is None else STEPS_PER_CALL
             for group in minibatch_groups(shuffled.minibatches(bs), per_call):
                 minibatches += len(group)
-                if compiled is not None:
+                # Only whole groups run compiled: one program per learner. The few left over
+                # at a pass's end (its short last minibatch: 20 000 = 312 x 64 + 32 rows) run
+                # eagerly, ~1 ms each, instead of compiling a program of their own (~25 s and
+                # ~15-30 MB of peak resident memory per shape, bench/RESULTS.md).
+                if compiled is not None and len(group) == per_call:
                     try:
                         row, keys, mse = compiled(group, pass_consts)
                     except CompileUnavailable as error:
