@@ -184,6 +184,9 @@ class CPO(Algorithm):
     multi_constraint = False
 
     def _evaluate(self, batch: Batch) -> PolicyEval:
+        """The policy on the whole batch with autograd's graph (for the surrogates' gradients);
+        the line search's candidates, without one, go through the core's blocked
+        :meth:`OnPolicyCore.evaluate`."""
         mean, log_std = self.core.actor(batch.obs)
         logp = gaussian_log_prob(batch.act, mean, log_std)
         return PolicyEval(logp, torch.exp(logp - batch.logp_old), mean, log_std)
@@ -212,7 +215,7 @@ class CPO(Algorithm):
         @torch.no_grad()
         def evaluate(fraction: float) -> Candidate:
             set_flat_params_(params, theta_old + fraction * step)
-            pe = self._evaluate(batch)
+            pe = self.core.evaluate(batch)
             new_r, new_c = plain_surrogates(batch, pe, cfg.cpo_surrogate_scale)
             kl = gaussian_kl(batch.mean_old, batch.log_std_old, pe.mean, pe.log_std).mean()
             return Candidate(float(new_r) - s_r_old, float(new_c) - s_c_old, float(kl))
@@ -233,7 +236,7 @@ class CPO(Algorithm):
             final_step = search.step_fraction * step
         set_flat_params_(params, theta_old + final_step)
         with torch.no_grad():
-            pe = self._evaluate(batch)
+            pe = self.core.evaluate(batch)
             new_r, new_c = plain_surrogates(batch, pe, cfg.cpo_surrogate_scale)
             kl = gaussian_kl(batch.mean_old, batch.log_std_old, pe.mean, pe.log_std).mean()
         return {
