@@ -10,6 +10,7 @@ With ``--results``, a campaign that stops parks each unfinished run (its newest 
 metrics and ``run.json``) in ``RESULTS/<task>/<algo>/seed<k>/resume/``, and the next
 invocation copies it into an empty run dir and continues it there: commit the parked dirs and
 a long run goes on in a fresh clone on another machine, epoch for epoch as if never stopped.
+A run dir with metrics but no checkpoint (nothing to resume from) is moved aside for it.
 
 After the runs, per task: ``<out>/<task>/results.md`` (printed too), one row per algorithm:
 
@@ -689,7 +690,12 @@ def park_run(plan: Plan, args) -> Path | None:
 
 def restore_run(plan: Plan, args) -> Path | None:
     """Copy a run parked by :func:`park_run` into a run dir that holds no run yet, so that it
-    resumes there. Returns the run dir if it did."""
+    resumes there. Returns the run dir if it did.
+
+    A run dir with a checkpoint is never touched (it resumes from its own, with a warning if
+    the parked one is newer). One with metrics but no checkpoint cannot resume (``acpo-train``
+    would refuse it) and would fail the job: it is moved aside, kept whole, as
+    ``<seed dir>.unresumable-<UTC time>``, and the parked run restored in its place."""
     if args.results is None:
         return None
     parked = seed_dir(args.results, plan.task, plan.algo, plan.seed) / PARK_DIR
@@ -697,14 +703,24 @@ def restore_run(plan: Plan, args) -> Path | None:
     if epoch is None:
         return None
     local = checkpoint_epoch(plan.run_dir)
-    if local is not None or (plan.run_dir / "metrics.jsonl").exists():
-        if local is None or local < epoch:
+    if local is not None:
+        if local < epoch:
             print(
-                f"learning: warning: {parked} holds epoch {epoch}, newer than {plan.run_dir}; "
-                "delete the run dir to continue from the parked run",
+                f"learning: warning: {parked} holds epoch {epoch}, newer than {plan.run_dir}'s "
+                f"{local}; the run continues from its own (delete it to continue from the "
+                "parked run)",
                 file=sys.stderr,
             )
         return None
+    if (plan.run_dir / "metrics.jsonl").exists():
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        aside = plan.run_dir.with_name(f"{plan.run_dir.name}.unresumable-{stamp}")
+        os.replace(plan.run_dir, aside)
+        print(
+            f"learning: {plan.run_dir} holds metrics but no checkpoint to resume from; "
+            f"moved to {aside}",
+            file=sys.stderr,
+        )
     shutil.copytree(parked, plan.run_dir, dirs_exist_ok=True)
     print(f"learning: restored {plan.run_dir} at epoch {epoch} from {parked}", flush=True)
     return plan.run_dir

@@ -483,6 +483,29 @@ def test_a_stopped_campaign_parks_its_unfinished_runs(bench, tmp_path, monkeypat
     assert (run_dir / "metrics.jsonl").read_bytes() == before
 
 
+def test_a_run_dir_with_no_checkpoint_gives_way_to_the_parked_run(bench, tmp_path, capsys):
+    """A local run dir with metrics but no checkpoint (deleted, say) cannot resume, and
+    ``acpo-train`` refuses to start over in it: the campaign moves it aside, kept whole, and
+    continues the parked run in its place, to the metrics of a run never stopped."""
+    whole, results = tmp_path / "whole", tmp_path / "results"
+    assert bench.main([*PARK_ARGS, "--out", str(whole)]) == 0
+    run_dir = stopped_after_epoch_1(whole, tmp_path / "here")
+    park = [*PARK_ARGS, "--out", str(tmp_path / "here"), "--results", str(results), "--park"]
+    assert bench.main(park) == 0
+    shutil.rmtree(run_dir / "checkpoints")
+    stale = (run_dir / "metrics.jsonl").read_bytes()
+    capsys.readouterr()
+    argv = [*PARK_ARGS, "--out", str(tmp_path / "here"), "--results", str(results)]
+    assert bench.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "no checkpoint to resume from" in err
+    (aside,) = run_dir.parent.glob("seed0.unresumable-*")
+    assert (aside / "metrics.jsonl").read_bytes() == stale
+    uninterrupted = bench.read_records(whole / "SafetyToyBudget-v0" / "ppo_lag" / "seed0")
+    assert without_timing(bench.read_records(run_dir)) == without_timing(uninterrupted)
+    assert "--resume true" in (run_dir / "train.log").read_text()
+
+
 def test_summary_figure_legends_every_panel_and_skips_unfinished_tasks(bench, tmp_path):
     """The legend lists an algorithm that only a later panel has (a run that is finished on
     one task only); a campaign with no finished run writes no figure (and does not fail)."""
