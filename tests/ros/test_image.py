@@ -32,6 +32,13 @@ WIDTH, HEIGHT = 64, 48
 IMAGES = {"image_period": 0.05, "image_width": WIDTH, "image_height": HEIGHT}
 
 
+def sim_node(context, namespace: str, **values) -> SimNode:
+    """A sim node of 2 envs and 200-step epochs, with ``values`` as its other parameters."""
+    values = {"num_envs": 2, "steps_per_epoch": 200, **values}
+    params = [rclpy.parameter.Parameter(k, value=v) for k, v in values.items()]
+    return SimNode(parameter_overrides=params, namespace=namespace, context=context)
+
+
 @pytest.fixture(scope="module")
 def watched(tmp_path_factory):
     """One small run with images and recording on: (records, run dir, bag)."""
@@ -67,17 +74,13 @@ def test_images_wait_for_the_first_epoch_instead_of_turning_off(context):
     """Brought up with no learner, the sim has no policy and so no scene yet: its image timer
     fires and publishes nothing, and images stay on for the first epoch (once, a render
     before the first reset failed and turned them off for the whole run)."""
-    node = SimNode(
-        parameter_overrides=[
-            rclpy.parameter.Parameter("task", value="SafetyHalfCheetahVelocity-v1"),
-            rclpy.parameter.Parameter("num_envs", value=2),
-            rclpy.parameter.Parameter("steps_per_epoch", value=200),
-            rclpy.parameter.Parameter("image_period", value=0.02),
-            rclpy.parameter.Parameter("image_width", value=WIDTH),
-            rclpy.parameter.Parameter("image_height", value=HEIGHT),
-        ],
-        namespace=NAMESPACE + "_early",
-        context=context,
+    node = sim_node(
+        context,
+        NAMESPACE + "_early",
+        task="SafetyHalfCheetahVelocity-v1",
+        image_period=0.02,
+        image_width=WIDTH,
+        image_height=HEIGHT,
     )
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     try:
@@ -96,16 +99,7 @@ def test_images_wait_for_the_first_epoch_instead_of_turning_off(context):
 
 
 def test_a_task_that_cannot_render_is_refused_at_configure(context):
-    node = SimNode(
-        parameter_overrides=[
-            rclpy.parameter.Parameter("task", value="SafetyToyBudget-v0"),
-            rclpy.parameter.Parameter("num_envs", value=2),
-            rclpy.parameter.Parameter("steps_per_epoch", value=200),
-            rclpy.parameter.Parameter("image_period", value=0.5),
-        ],
-        namespace=NAMESPACE,
-        context=context,
-    )
+    node = sim_node(context, NAMESPACE, task="SafetyToyBudget-v0", image_period=0.5)
     try:
         bring_up(node)
         assert node.sim is None  # configure failed, with the reason in the log
