@@ -272,8 +272,8 @@ class OnPolicyCore:
                 minibatches += len(group)
                 # Only whole groups run compiled: one program per learner. The few left over
                 # at a pass's end (its short last minibatch: 20 000 = 312 x 64 + 32 rows) run
-                # eagerly, ~1 ms each, instead of compiling a program of their own (~25 s and
-                # ~15-30 MB of peak resident memory per shape, bench/RESULTS.md).
+                # eagerly, ~1 ms each, instead of compiling a program of their own (10-25 s of
+                # the first epoch per shape, bench/RESULTS.md).
                 if compiled is not None and len(group) == per_call:
                     try:
                         row, keys, mse = compiled(group, pass_consts)
