@@ -132,7 +132,7 @@ class VectorEnv:
         instead of in its wrappers: the action's shape (the env's own step), the reset before
         the first step (OrderEnforcing) and the truncation at ``max_episode_steps``
         (TimeLimit: ``elapsed >= max_episode_steps``)."""
-        if not self._was_reset:
+        if not self.ready:
             raise gymnasium.error.ResetNeeded("VectorEnv.step before reset_epoch")
         if env_actions.shape != (self.num_envs, self.act_dim):
             raise ValueError(
@@ -165,7 +165,7 @@ class VectorEnv:
         and the vector reset: there is no scene before that)."""
         if self.render_size is None:
             raise ValueError(f"{self.task}: no render_size was given, env 0 does not render")
-        if not self._was_reset:
+        if not self.ready:
             raise gymnasium.error.ResetNeeded("VectorEnv.render_first before reset_epoch")
         return self.envs[0].render()
 
