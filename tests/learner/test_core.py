@@ -191,6 +191,30 @@ def test_the_critics_evaluate_the_batch_in_blocks_to_the_same_values(monkeypatch
                 torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=name)
 
 
+def test_a_blocked_evaluation_frees_each_block_before_the_next(monkeypatch):
+    """Each block's result goes into ``out`` and is freed before the next block runs, so the
+    blocks reuse one block's memory (results kept for a concatenation made each block take
+    fresh heap pages: bench/RESULTS.md)."""
+    import weakref
+
+    from acpo_learner.algos import on_policy_core
+
+    monkeypatch.setattr(on_policy_core, "EVAL_BLOCK_ROWS", 3)
+    results: list[weakref.ref] = []
+
+    def doubled(block: torch.Tensor) -> torch.Tensor:
+        assert all(r() is None for r in results), "an earlier block's result is alive"
+        y = (block * 2).T  # (features, rows): written along dim 1
+        results.append(weakref.ref(y))
+        return y
+
+    rows = torch.arange(20.0).reshape(10, 2)
+    out = torch.full((2, 10), float("nan"))
+    assert on_policy_core.in_blocks(doubled, rows, out, dim=1) is out
+    assert len(results) == 4  # 3 + 3 + 3 + 1 rows
+    assert torch.equal(out, rows.T * 2)
+
+
 @pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
 def test_record_rejects_malformed_transitions():
     algo = ACPO(ACPOConfig(total_steps=64, steps_per_epoch=64), 2, 1, 4, 1, 0)

@@ -52,6 +52,25 @@ LOGGER = logging.getLogger("acpo_learner")
 EVAL_BLOCK_ROWS = 4096
 
 
+@torch.no_grad()
+def in_blocks(
+    fn: Callable[[torch.Tensor], torch.Tensor], rows: torch.Tensor, out: torch.Tensor, dim: int
+) -> torch.Tensor:
+    """``fn`` on ``rows`` in blocks of :data:`EVAL_BLOCK_ROWS`, each block's result written
+    into ``out`` (whose axis ``dim`` runs over the rows), which is returned.
+
+    Written in place rather than concatenated: a block's activations are freed before the
+    next block's are allocated, and nothing else is, so every block reuses the same heap
+    memory. With the blocks' small results kept alive between them, each new block took
+    fresh pages instead: the critics' 10 blocks of an epoch grew the resident set by 2-4 MiB
+    each, and after a cold compilation that transient set the run's peak (``bench/RESULTS.md``).
+    """
+    for start in range(0, len(rows), EVAL_BLOCK_ROWS):
+        block = rows[start : start + EVAL_BLOCK_ROWS]
+        out.narrow(dim, start, len(block)).copy_(fn(block))
+    return out
+
+
 class OnPolicyCore:
     """Networks, optimizers, rollout storage, normalizer and episode window of one learner."""
 
@@ -165,8 +184,9 @@ class OnPolicyCore:
         # bit unless a block has only a handful of rows, which another matrix-product kernel
         # rounds differently) without the whole batch's (H, 2TN, 64) activations at once, the
         # largest transient of an epoch.
-        blocks = (*obs.split(EVAL_BLOCK_ROWS), *next_obs.split(EVAL_BLOCK_ROWS))
-        values = torch.cat([self.critics(x) for x in blocks], dim=1)  # (1+K, 2TN)
+        values = obs.new_empty(1 + k, 2 * t * n)
+        in_blocks(self.critics, obs, values[:, : t * n], dim=1)
+        in_blocks(self.critics, next_obs, values[:, t * n :], dim=1)
         values = values.T.double().numpy()
         v, v_next = values[: t * n].reshape(t, n, 1 + k), values[t * n :].reshape(t, n, 1 + k)
         gammas = np.array([cfg.gamma] + [cfg.cost_gamma] * k)
@@ -207,8 +227,8 @@ class OnPolicyCore:
         """The actor's ``(mean, log_std)`` on a whole batch of states, no gradient, in blocks
         of :data:`EVAL_BLOCK_ROWS` rows as the critics' values in :meth:`prepare_batch`: the
         same values, without the whole batch's hidden activations at once."""
-        mean = torch.cat([self.actor.mean_net(x) for x in obs.split(EVAL_BLOCK_ROWS)])
-        return mean, self.actor.log_std
+        mean = obs.new_empty(len(obs), self.actor.log_std.shape[0])
+        return in_blocks(self.actor.mean_net, obs, mean, dim=0), self.actor.log_std
 
     @torch.no_grad()
     def evaluate(self, batch: Batch) -> PolicyEval:
