@@ -227,7 +227,7 @@ class OnPolicyCore:
         """The actor's ``(mean, log_std)`` on a whole batch of states, no gradient, in blocks
         of :data:`EVAL_BLOCK_ROWS` rows as the critics' values in :meth:`prepare_batch`: the
         same values, without the whole batch's hidden activations at once."""
-        mean = obs.new_empty(len(obs), self.actor.log_std.shape[0])
+        mean = obs.new_empty(len(obs), self.act_dim)
         return in_blocks(self.actor.mean_net, obs, mean, dim=0), self.actor.log_std
 
     @torch.no_grad()
