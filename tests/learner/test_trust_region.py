@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 
@@ -20,6 +21,7 @@ from acpo_learner.algos.trust_region import (
     kl_hessian_vector_product,
     set_flat_params_,
 )
+from acpo_learner.core import dense
 from acpo_learner.core.networks import GaussianActor, gaussian_kl
 
 
@@ -64,9 +66,9 @@ def test_conjugate_gradient_stops_on_the_residual_tolerance():
     assert len(calls) == 1  # H = 4 I is solved exactly by the first step
 
 
-def _tiny_actor() -> tuple[GaussianActor, torch.Tensor]:
+def _tiny_actor(hidden: tuple[int, ...] = (5,)) -> tuple[GaussianActor, torch.Tensor]:
     torch.manual_seed(0)
-    actor = GaussianActor(3, 2, (5,)).double()
+    actor = GaussianActor(3, 2, hidden).double()
     with torch.no_grad():
         actor.log_std.copy_(torch.tensor([-0.3, 0.4]))
     obs = torch.randn(11, 3, dtype=torch.float64)
@@ -98,8 +100,9 @@ def _kl_of_flat(actor, obs, mean_old, log_std_old):
     ],
     ids=["fisher", "fisher-blocks-of-4", "fisher-blocks-of-1", "kl-hessian"],
 )
-def test_fisher_vector_product_matches_the_explicit_kl_hessian(product):
-    actor, obs = _tiny_actor()
+@pytest.mark.parametrize("hidden", [(), (5,), (5, 4), (5, 4, 3)], ids=lambda h: f"hidden{h}")
+def test_fisher_vector_product_matches_the_explicit_kl_hessian(product, hidden):
+    actor, obs = _tiny_actor(hidden)
     with torch.no_grad():
         mean_old, log_std_old = actor(obs)
         log_std_old = log_std_old.clone()
@@ -165,6 +168,43 @@ def test_fisher_vector_product_in_blocks_equals_one_block_in_float32():
     assert torch.equal(v, kept)
     with pytest.raises(ValueError, match="block_rows"):
         gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, 0.1, 0)
+
+
+@pytest.mark.parametrize("onednn", [True, False], ids=["onednn", "addmm"])
+@pytest.mark.parametrize("hidden", [(64, 64), (64,), (32, 48, 40)], ids=lambda h: f"hidden{h}")
+def test_fisher_vector_product_in_float32_matches_float64(monkeypatch, onednn, hidden):
+    """The float32 product, on oneDNN's or on ``addmm``'s kernels, equals the float64 one of
+    the same actor and states to float32 rounding: what runs in training is checked, not only
+    the float64 path of the exact references."""
+    if onednn and not dense.onednn_available():
+        pytest.skip("this torch has no oneDNN linear")
+    monkeypatch.setattr(dense, "_available", onednn)
+    calls = []
+    monkeypatch.setattr(dense, "_probe", lambda: calls.append(1) or onednn)
+    torch.manual_seed(4)
+    actor = GaussianActor(17, 6, hidden)
+    with torch.no_grad():
+        actor.log_std.uniform_(-1.0, 0.3)
+    obs = torch.randn(4500, 17)  # two blocks of 2 048 and a short one
+    with torch.no_grad():
+        mean_old, log_std_old = actor(obs)
+    fvp32 = gaussian_fisher_vector_product(actor, obs, mean_old, log_std_old, 0.1)
+    actor64 = copy.deepcopy(actor).double()
+    obs64, log_std64 = obs.double(), log_std_old.double()
+    fvp64 = gaussian_fisher_vector_product(actor64, obs64, mean_old.double(), log_std64, 0.1)
+    v = torch.randn(flat_params(list(actor.parameters())).numel())
+    expected = fvp64(v.double())
+    with torch.profiler.profile() as prof:
+        got = fvp32(v)
+    onednn_calls = sum(
+        e.count for e in prof.key_averages() if e.key.startswith("mkldnn::_linear_pointwise")
+    )
+    assert (onednn_calls > 0) == onednn
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(
+        got.double(), expected, rtol=1e-4, atol=1e-5 * float(expected.abs().max())
+    )
+    assert calls == []  # the availability was not probed again
 
 
 def test_flat_parameter_helpers_round_trip():

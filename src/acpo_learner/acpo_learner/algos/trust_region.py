@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import torch
 
+from acpo_learner.core.dense import linear
 from acpo_learner.core.networks import GaussianActor, gaussian_kl, mlp_forward_saving
 
 FisherProduct = Callable[[torch.Tensor], torch.Tensor]
@@ -101,9 +102,8 @@ def conjugate_gradient(
 #: States per block of :func:`gaussian_fisher_vector_product`: a block's activations and
 #: tangents (2 048 × 64 floats, 512 KiB each) stay in a core's L2 cache between the forward
 #: and the backward half of a product, where whole-batch ones (5 MB at 20 000 states) are
-#: read back from memory by every elementwise step. Measured on 20 000 HalfCheetah states
-#: (64-64 actor, one core): 25 ms per product against 31–34 ms unblocked; 512-row blocks
-#: lose it again to operator dispatch (``bench/RESULTS.md``, 2026-12-18).
+#: read back from memory by every elementwise step; smaller blocks lose it again to the
+#: per-call cost of the products (``bench/RESULTS.md``, 2026-12-18 and 2026-12-25).
 FISHER_BLOCK_ROWS = 2048
 
 
@@ -132,53 +132,83 @@ def gaussian_fisher_vector_product(
     The sum over states runs in blocks of ``block_rows`` states (:data:`FISHER_BLOCK_ROWS`),
     each block's ``Jᵀ u`` added into the result: the same product, summed in another order
     (equal to float rounding for any ``block_rows``).
+
+    How the products are laid out (the arithmetic is the one above; ``bench/RESULTS.md``,
+    "Issue 11, fifteenth session"): the products of many rows by a layer's weight run on
+    :func:`acpo_learner.core.dense.linear` (oneDNN in float32: twice MKL's rate on the AVX-512
+    cores it is timed on). A hidden layer's two forward products (its input times ``dW``, the
+    previous tangent times ``W``) are one, on the two side by side. The output layer, only
+    ``act_dim`` wide, and the whole backward work on transposed ``(width, rows)`` operands,
+    whose products have long rows: MKL takes ~4× longer for a 2 048 × 64 by 64 × 6 product
+    than for its transpose, and the weight gradients are then products of two row-contiguous
+    operands. Per HalfCheetah product (20 000 states): 8.7 ms, against 14.0 ms for the same
+    sums in the row-major layout on MKL.
     """
     del mean_old
     if block_rows < 1:
         raise ValueError(f"block_rows must be >= 1, got {block_rows}")
     net = actor.mean_net
     weights, biases = net.layer_params
+    hidden = len(weights) - 1  # hidden layers; layer `hidden` is the output layer
     outputs = mlp_forward_saving(weights, biases, obs)  # [x, h_1, ..., y]
     slopes = [1.0 - h * h for h in outputs[1:-1]]  # tanh' at each hidden layer
     n = obs.shape[0]
-    blocks = [  # per block: the inputs of every layer and tanh' at every hidden layer
-        (
-            [x[start : start + block_rows] for x in outputs[:-1]],
-            [s[start : start + block_rows] for s in slopes],
-        )
-        for start in range(0, n, block_rows)
-    ]
+    blocks = []  # per block: what the forward and what the backward half of a product reads
+    for start in range(0, n, block_rows):
+        rows = slice(start, start + block_rows)
+        slope = [s[rows] for s in slopes]
+        # Layer i > 0 takes [its input | the tangent of layer i - 1] (rows, 2 · in) times
+        # [dW_i ; W_i]: one product of twice the depth in place of two. The left halves are
+        # the inputs (filled here), the right halves are written by every product.
+        stacked = [torch.cat([x[rows], torch.empty_like(x[rows])], 1) for x in outputs[1:-1]]
+        inputs = [obs[rows], *(x[:, : x.shape[1] // 2] for x in stacked)]
+        # The backward runs on (width, rows) operands: every hidden layer's input and tanh'.
+        inputs_t = [x.T.contiguous() for x in inputs[:hidden]]
+        slope_t = [s.T.contiguous() for s in slope]
+        blocks.append(((inputs[0], slope, stacked), (inputs[hidden], inputs_t, slope_t)))
+    del outputs  # the blocks hold what the products read
     params = list(actor.parameters())
     sizes = [p.numel() for p in params]
     position = {id(p): i for i, p in enumerate(params)}
     at_w = [position[id(w)] for w in weights]
     at_b = [position[id(b)] for b in biases]
     at_std = position[id(actor.log_std)]
-    scale = torch.exp(-2.0 * log_std_old.detach()) / n  # σ_old⁻² / N
-    layers = len(weights)
-    weights_t = [w.T.contiguous() for w in weights]
+    scale = (torch.exp(-2.0 * log_std_old.detach()) / n).unsqueeze(1)  # σ_old⁻² / N, (A, 1)
+    weights_t = [w.T.contiguous() for w in weights]  # (out, in): dense.linear's layout
+    weights_c = [w.contiguous() for w in weights]  # (in, out): W_i @ (…) as dense.linear
 
     @torch.no_grad()
     def fvp(v: torch.Tensor) -> torch.Tensor:
         chunks = [c.view_as(p) for c, p in zip(v.split(sizes), params, strict=True)]
-        dw, db = [chunks[i] for i in at_w], [chunks[i] for i in at_b]
+        dw_t = [chunks[i].T.contiguous() for i in at_w]
+        db = [chunks[i] for i in at_b]
         out = torch.zeros_like(v)
         into = [c.view_as(p) for c, p in zip(out.split(sizes), params, strict=True)]
         into[at_std].copy_(chunks[at_std]).mul_(2.0)
-        for inputs, slope in blocks:
-            # J v, layer by layer (in place where a product's result is not needed again:
-            # the same arithmetic, fewer buffers allocated per product).
-            tangent = torch.addmm(db[0], inputs[0], dw[0])
-            for i in range(1, layers):
-                tangent = torch.addmm(db[i], inputs[i], dw[i]).addmm_(
-                    tangent.mul_(slope[i - 1]), weights[i]
-                )
-            grad = tangent.mul_(scale)
-            for i in range(layers - 1, -1, -1):  # Jᵀ (σ⁻² J v / N), added block by block
-                into[at_w[i]].addmm_(inputs[i].T, grad)
-                into[at_b[i]].add_(grad.sum(0))
-                if i:
-                    grad = (grad @ weights_t[i]).mul_(slope[i - 1])
+        stacked_w = [  # [dW_i ; W_i] in dense.linear's (out, in) layout, i > 0
+            torch.cat([dw_t[i], weights_t[i]], 1) for i in range(1, hidden + 1)
+        ]
+        for (obs_rows, slope, stacked), (last_input, inputs_t, slope_t) in blocks:
+            # J v through the hidden layers, (rows, width), each written into the next
+            # layer's stacked input ...
+            z = linear(obs_rows, dw_t[0], db[0]) if hidden else None
+            for i in range(hidden):
+                torch.mul(z, slope[i], out=stacked[i][:, stacked[i].shape[1] // 2 :])
+                if i + 1 < hidden:
+                    z = linear(stacked[i], stacked_w[i], db[i + 1])
+            # ... and the output layer's, transposed: (act_dim, rows), times σ⁻² / N.
+            if hidden:
+                grad_t = torch.mm(stacked_w[-1], stacked[-1].T)
+            else:
+                grad_t = torch.mm(dw_t[0], obs_rows.T)
+            grad_t.add_(db[hidden].unsqueeze(1)).mul_(scale)
+            # Jᵀ (σ⁻² J v / N), layer by layer on (width, rows) gradients, added block by block.
+            into[at_w[hidden]].add_(torch.mm(grad_t, last_input).T)
+            into[at_b[hidden]].add_(grad_t.sum(1))
+            for i in range(hidden - 1, -1, -1):
+                grad_t = linear(weights_c[i + 1], grad_t.T).mul_(slope_t[i])
+                into[at_w[i]].add_(linear(inputs_t[i], grad_t))
+                into[at_b[i]].add_(grad_t.sum(1))
         return out.add_(v, alpha=damping)
 
     return fvp
