@@ -1,12 +1,14 @@
-"""``core/dense.linear``: oneDNN's products where it runs them, ``addmm``'s elsewhere."""
+"""The faster CPU kernels: ``core/dense.linear`` (oneDNN's products where it runs them,
+``addmm``'s elsewhere) and ``core/networks.tanh`` (numpy's outside autograd)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch.profiler import profile
 
-from acpo_learner.core import dense
+from acpo_learner.core import dense, networks
 
 ONEDNN_OP = "mkldnn::_linear_pointwise"
 
@@ -81,3 +83,49 @@ def test_the_probe_answers_what_this_torch_can_do(monkeypatch):
     x, w, b, _ = _operands(2048, 64, 64)
     got, calls = _onednn_calls(lambda: dense.linear(x, w, b))
     assert calls == 0 and torch.equal(got, torch.addmm(b, x, w.T))
+
+
+# ---------------------------------------------------------------- networks.tanh
+
+
+def test_tanh_outside_autograd_is_numpys_in_place_and_faithful():
+    x = torch.linspace(-9.0, 9.0, 40_001)
+    x = torch.cat([x, torch.randn(10_000) * 1e-5])
+    exact = torch.tanh(x.double())
+    with torch.no_grad():
+        y = networks.tanh(x.clone())
+        kept = x.clone()
+        z = networks.tanh(kept)
+    assert z is kept  # overwritten, not copied
+    ulp = torch.from_numpy(np.spacing(exact.abs().float().numpy())).double()
+    assert float(((y.double() - exact).abs() / ulp).max()) <= 2.0
+    assert np.array_equal(y.numpy(), np.tanh(x.numpy()))
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["grad", "requires_grad_under_no_grad", "float64", "strided", "vmap"],
+)
+def test_tanh_leaves_to_torch_what_autograd_or_a_transform_sees(case):
+    x = torch.randn(300, 64)
+    if case == "grad":
+        x.requires_grad_(True)
+        y = networks.tanh(x)
+        assert y is not x
+        (g,) = torch.autograd.grad(y.sum(), x)
+        torch.testing.assert_close(g, 1.0 - torch.tanh(x.detach()) ** 2)
+        return
+    with torch.no_grad():
+        if case == "requires_grad_under_no_grad":
+            x.requires_grad_(True)
+            y = networks.tanh(x)
+        elif case == "float64":
+            x = x.double()
+            y = networks.tanh(x)
+        elif case == "strided":
+            x = x.T
+            y = networks.tanh(x)
+        else:
+            y = torch.vmap(networks.tanh)(x)
+    assert y is not x
+    assert torch.equal(y, torch.tanh(x))

@@ -21,11 +21,40 @@ import itertools
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 LOG_2PI = math.log(2.0 * math.pi)
 _tanh_backward = torch.ops.aten.tanh_backward
+_is_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """``torch.tanh(x)``; a fresh activation outside autograd goes through numpy's kernel, in
+    place.
+
+    torch 2.13's float32 ``tanh`` on CPU takes ~2.3 ns per element on the AVX-512 cores this
+    project is timed on; numpy's vectorised one ~0.17 ns (``bench/RESULTS.md``, "Issue 11,
+    fifteenth session"). Both are faithful to float32 (within 0.51 and 1.37 ulp of the exact
+    value, measured); the rollout's numpy actor already uses numpy's. Anything autograd,
+    ``torch.func`` or ``torch.compile`` sees keeps ``torch.tanh``: only tensors that nothing
+    differentiates, that are plain CPU float32 and contiguous, and that the caller owns (the
+    result of the product just before) are overwritten.
+    """
+    if (
+        x.dtype == torch.float32
+        and not x.requires_grad
+        and not torch.is_grad_enabled()
+        and x.device.type == "cpu"
+        and x.is_contiguous()
+        and not _is_wrapped(x)
+        and not torch.compiler.is_compiling()
+    ):
+        a = x.numpy()
+        np.tanh(a, out=a)
+        return x
+    return torch.tanh(x)
 
 
 def _uniform_init(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
@@ -68,7 +97,7 @@ class DenseMLP(nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.addmm(b, x, w)
             if i < last:
-                x = torch.tanh(x)
+                x = tanh(x)
         return x
 
 
@@ -88,7 +117,7 @@ def mlp_forward_saving(
     for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
         x = linear(b, x, w)
         if i < last:
-            x = torch.tanh(x)
+            x = tanh(x)
         outputs.append(x)
     return outputs
 
@@ -214,7 +243,7 @@ class StackedCritics(nn.Module):
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(b, x, w)
             if i < last:
-                x = torch.tanh(x)
+                x = tanh(x)
         return x.squeeze(-1)
 
     @torch.no_grad()
