@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch.autograd import forward_ad
 from torch.profiler import profile
 
 from acpo_learner.core import dense, networks
@@ -104,7 +105,7 @@ def test_tanh_outside_autograd_is_numpys_in_place_and_faithful():
 
 @pytest.mark.parametrize(
     "case",
-    ["grad", "requires_grad_under_no_grad", "float64", "strided", "vmap"],
+    ["grad", "requires_grad_under_no_grad", "float64", "strided", "vmap", "dual"],
 )
 def test_tanh_leaves_to_torch_what_autograd_or_a_transform_sees(case):
     x = torch.randn(300, 64)
@@ -125,7 +126,13 @@ def test_tanh_leaves_to_torch_what_autograd_or_a_transform_sees(case):
         elif case == "strided":
             x = x.T
             y = networks.tanh(x)
-        else:
+        elif case == "vmap":
             y = torch.vmap(networks.tanh)(x)
+        else:
+            with forward_ad.dual_level():
+                dual = forward_ad.make_dual(x, torch.ones_like(x))
+                primal, tangent = forward_ad.unpack_dual(networks.tanh(dual))
+            torch.testing.assert_close(tangent, 1.0 - torch.tanh(x) ** 2)
+            y = primal
     assert y is not x
     assert torch.equal(y, torch.tanh(x))

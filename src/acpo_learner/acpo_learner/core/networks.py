@@ -24,6 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from torch import nn
+from torch.autograd import forward_ad
 
 LOG_2PI = math.log(2.0 * math.pi)
 _tanh_backward = torch.ops.aten.tanh_backward
@@ -38,9 +39,9 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
     project is timed on; numpy's vectorised one ~0.17 ns (``bench/RESULTS.md``, "Issue 11,
     fifteenth session"). Both are faithful to float32 (within 0.51 and 1.37 ulp of the exact
     value, measured); the rollout's numpy actor already uses numpy's. Anything autograd,
-    ``torch.func`` or ``torch.compile`` sees keeps ``torch.tanh``: only tensors that nothing
-    differentiates, that are plain CPU float32 and contiguous, and that the caller owns (the
-    result of the product just before) are overwritten.
+    ``torch.func``, forward-mode AD or ``torch.compile`` sees keeps ``torch.tanh``: only
+    tensors that nothing differentiates, that are plain CPU float32 and contiguous, and that
+    the caller owns (the result of the product just before) are overwritten.
     """
     if (
         x.dtype == torch.float32
@@ -49,6 +50,7 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
         and x.device.type == "cpu"
         and x.is_contiguous()
         and not _is_wrapped(x)
+        and forward_ad._current_level < 0  # no forward-mode dual tensors about
         and not torch.compiler.is_compiling()
     ):
         a = x.numpy()
