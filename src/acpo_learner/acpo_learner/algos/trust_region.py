@@ -174,8 +174,9 @@ def gaussian_fisher_vector_product(
     at_b = [position[id(b)] for b in biases]
     at_std = position[id(actor.log_std)]
     scale = (torch.exp(-2.0 * log_std_old.detach()) / n).unsqueeze(1)  # σ_old⁻² / N, (A, 1)
-    weights_t = [w.T.contiguous() for w in weights]  # (out, in): dense.linear's layout
-    weights_c = [w.contiguous() for w in weights]  # (in, out): W_i @ (…) as dense.linear
+    # W_i as dense.linear's (out, in) weight, for the layers past the first; the backward
+    # takes W_i itself, (in, out), as the left operand.
+    weights_t = [None, *(w.T.contiguous() for w in weights[1:])]
 
     @torch.no_grad()
     def fvp(v: torch.Tensor) -> torch.Tensor:
@@ -206,7 +207,7 @@ def gaussian_fisher_vector_product(
             into[at_w[hidden]].add_(torch.mm(grad_t, last_input).T)
             into[at_b[hidden]].add_(grad_t.sum(1))
             for i in range(hidden - 1, -1, -1):
-                grad_t = linear(weights_c[i + 1], grad_t.T).mul_(slope_t[i])
+                grad_t = linear(weights[i + 1], grad_t.T).mul_(slope_t[i])
                 into[at_w[i]].add_(linear(inputs_t[i], grad_t))
                 into[at_b[i]].add_(grad_t.sum(1))
         return out.add_(v, alpha=damping)
