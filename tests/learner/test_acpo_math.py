@@ -236,3 +236,18 @@ def test_presets_are_the_published_variants():
         assert set(values) <= set(ACPOConfig.__dataclass_fields__)
     with pytest.raises(ValueError, match="unknown ACPO preset"):
         preset_config("fastest")
+
+
+def test_sigma_hold_then_ramp():
+    """σ stays at σ_0 for the hold epochs, then ramps at (σ_max − σ_0)/W per epoch."""
+    config = ACPOConfig(
+        sigma_schedule="linear_warmup",
+        sigma_init=0.5,
+        sigma_max=20.0,
+        sigma_hold_epochs=10,
+        sigma_warmup_epochs=10,
+    )
+    assert [sigma_at(config, k) for k in (0, 9, 10)] == pytest.approx([0.5, 0.5, 0.5])
+    assert sigma_at(config, 11) == pytest.approx(2.45)
+    assert sigma_at(config, 15) == pytest.approx(10.25)
+    assert [sigma_at(config, k) for k in (20, 21, 1000)] == pytest.approx([20.0] * 3)

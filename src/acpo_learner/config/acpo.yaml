@@ -76,6 +76,7 @@
     sigma_init: 1.0
     sigma_max: 20.0
     sigma_warmup_epochs: 50
+    sigma_hold_epochs: 0
     sigma_schedule: constant
     xi_init: xi_star
     policy_slack: exact

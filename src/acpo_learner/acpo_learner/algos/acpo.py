@@ -76,6 +76,9 @@ class ACPOConfig(OnPolicyConfig):
         20.0, "exact-penalty weight sigma_max (the cap of the cost weight w)", low=0.0
     )
     sigma_warmup_epochs: int = option(50, "epochs of the linear sigma warm-up", low=1)
+    sigma_hold_epochs: int = option(
+        0, "epochs sigma stays at sigma_init before its linear warm-up starts", low=0
+    )
     sigma_schedule: str = option(
         "constant",
         "sigma schedule ('constant' = ACPO code)",
@@ -194,11 +197,13 @@ def xi_branch(residual: np.ndarray, lam: np.ndarray, rho: float, sigma: float) -
 
 
 def sigma_at(config: ACPOConfig, epoch: int) -> float:
-    """σ_k = min(σ_max, σ_0 + kΔ), Δ = (σ_max − σ_0)/warm-up epochs; or σ_max if constant."""
+    """σ_k = min(σ_max, σ_0 + max(0, k − H)Δ), H the hold epochs, Δ = (σ_max − σ_0)/warm-up
+    epochs; or σ_max if constant."""
     if config.sigma_schedule == "constant":
         return config.sigma_max
     delta = (config.sigma_max - config.sigma_init) / config.sigma_warmup_epochs
-    return min(config.sigma_max, config.sigma_init + epoch * delta)
+    ramp = max(0, epoch - config.sigma_hold_epochs)
+    return min(config.sigma_max, config.sigma_init + ramp * delta)
 
 
 @dataclass(frozen=True)
