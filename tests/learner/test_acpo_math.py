@@ -131,12 +131,21 @@ def test_exact_admm_keeps_lambda_in_zero_sigma():
 
 
 def test_sigma_schedule():
-    config = ACPOConfig(sigma_schedule="linear_warmup", sigma_max=5.0)  # the paper's warm-up
+    config = ACPOConfig(  # the paper's warm-up
+        sigma_schedule="linear_warmup",
+        sigma_init=1.0,
+        sigma_max=5.0,
+        sigma_warmup_epochs=50,
+        sigma_hold_epochs=0,
+    )
     assert sigma_at(config, 0) == pytest.approx(1.0)
     assert sigma_at(config, 1) == pytest.approx(1.08)
     assert sigma_at(config, 50) == pytest.approx(5.0)
     assert sigma_at(config, 500) == pytest.approx(5.0)
-    assert sigma_at(ACPOConfig(), 0) == pytest.approx(20.0)  # the default: constant
+    # the default: held at 0.5 for 10 epochs, then 0.5 -> 20 over 10
+    default = [sigma_at(ACPOConfig(), k) for k in (0, 10, 11, 20, 100)]
+    assert default == pytest.approx([0.5, 0.5, 2.45, 20.0, 20.0])
+    assert sigma_at(preset_config("paper"), 0) == pytest.approx(1.0)
     assert sigma_at(preset_config("paper"), 50) == pytest.approx(5.0)
     assert sigma_at(preset_config("acpo-code"), 0) == pytest.approx(5.0)
 

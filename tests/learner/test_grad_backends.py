@@ -115,7 +115,8 @@ def test_compiled_backend_gives_the_hand_update(name):
     [
         {"policy_slack": "fixed", "entropy_coef": 0.01, "xi_lr": 0.1},  # the ADMM square
         {"policy_slack": "exact", "sigma_max": 0.05},  # w at the cap σ
-        {"sigma_schedule": "linear_warmup"},  # σ changes every epoch: no recompilation
+        {"sigma_hold_epochs": 0},  # σ changes every epoch: no recompilation
+        {"sigma_schedule": "constant"},  # σ ≡ σ_max
     ],
 )
 def test_compiled_acpo_variants(overrides):

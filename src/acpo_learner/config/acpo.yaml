@@ -73,11 +73,11 @@
     xi_lr: 1.0
     lambda_lr: 0.01
     lambda_init: 0.001
-    sigma_init: 1.0
+    sigma_init: 0.5
     sigma_max: 20.0
-    sigma_warmup_epochs: 50
-    sigma_hold_epochs: 0
-    sigma_schedule: constant
+    sigma_warmup_epochs: 10
+    sigma_hold_epochs: 10
+    sigma_schedule: linear_warmup
     xi_init: xi_star
     policy_slack: exact
     cost_margin: 0.4

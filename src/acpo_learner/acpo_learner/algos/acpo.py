@@ -49,9 +49,13 @@ class ACPOConfig(OnPolicyConfig):
     The defaults are this project's, chosen to keep the constraint at any budget (§2.5):
     Theorem 3's PI gains at CPPOPID's K_p = ρ = 0.1, K_i = ϱ = 0.01; the slack minimised with
     the policy (w = clip(λ + ρ L_c, 0, σ), never negative); the exact slack step (ϑ = 1,
-    ξ₀ = ξ*); σ ≡ 20 (no warm-up, nothing tied to the run's length; above the multiplier
-    the constraint needs, as the exact penalty must be, paper Lemma 2); a 40 % margin below
-    the limit (the PI loop lags a rising cost by a few units, a 5-epoch mean of a navigation
+    ξ₀ = ξ*); a soft start of the cap σ of the cost weight w: 0.5 for the first 10 epochs,
+    then 0.5 → 20 over 10 more (a navigation task's random policy costs 3–5× the limit, and a
+    controller at full authority answers at once with a cost term ~25× the reward term, under
+    which the policy learns to avoid hazards and never to reach goals; counted in epochs of
+    fixed size, so nothing depends on the run's length; 20 is above the multiplier the
+    constraint needs, as the exact penalty must be, paper Lemma 2); a 40 % margin below the
+    limit (the PI loop lags a rising cost by a few units, a 5-epoch mean of a navigation
     task's cost spreads by ±5–14, and the mean action costs more than the sampled one that
     trained); a constant actor LR (no decay to 0: the controller acts through the policy's
     steps, so a decayed LR leaves the last epochs of every run, whatever its length, without
@@ -71,16 +75,16 @@ class ACPOConfig(OnPolicyConfig):
     )
     lambda_lr: float = option(0.01, "multiplier step varrho (integral gain)", low=0.0)
     lambda_init: float = option(0.001, "initial multiplier lambda_0")
-    sigma_init: float = option(1.0, "initial exact-penalty weight sigma_0", low=0.0)
+    sigma_init: float = option(0.5, "initial exact-penalty weight sigma_0", low=0.0)
     sigma_max: float = option(
         20.0, "exact-penalty weight sigma_max (the cap of the cost weight w)", low=0.0
     )
-    sigma_warmup_epochs: int = option(50, "epochs of the linear sigma warm-up", low=1)
+    sigma_warmup_epochs: int = option(10, "epochs of the linear sigma warm-up", low=1)
     sigma_hold_epochs: int = option(
-        0, "epochs sigma stays at sigma_init before its linear warm-up starts", low=0
+        10, "epochs sigma stays at sigma_init before its linear warm-up starts", low=0
     )
     sigma_schedule: str = option(
-        "constant",
+        "linear_warmup",
         "sigma schedule ('constant' = ACPO code)",
         choices=("linear_warmup", "constant"),
     )
@@ -140,7 +144,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "lambda_lr": 0.0002,
         "lambda_init": 0.001,
         "sigma_schedule": "constant",
+        "sigma_init": 1.0,
         "sigma_max": 5.0,
+        "sigma_warmup_epochs": 50,
+        "sigma_hold_epochs": 0,
         "xi_init": "neg_residual",
         "policy_slack": "fixed",
         "cost_margin": 0.0,
@@ -158,6 +165,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "sigma_init": 1.0,
         "sigma_max": 5.0,
         "sigma_warmup_epochs": 50,
+        "sigma_hold_epochs": 0,
         "xi_init": "zero",
         "policy_slack": "fixed",
         "cost_margin": 0.0,
