@@ -98,6 +98,36 @@ def test_images_wait_for_the_first_epoch_instead_of_turning_off(context):
         node.destroy_node()
 
 
+def test_a_slow_renderer_leaves_the_sim_a_period_between_frames(context):
+    """A draw that takes longer than ``image_period`` (software GL on a loaded CPU) must not
+    take the sim's whole time: the next frame is due a period after the last one ended. (It
+    was due a period after the last one started, so an overdue tick drew again at once and
+    the lock-step only moved between frames.)"""
+    period, draw = 0.05, 0.12
+    node = sim_node(context, NAMESPACE + "_slow", image_period=period)
+    draws: list[tuple[float, float]] = []
+
+    def slow_draw() -> None:
+        start = time.monotonic()
+        time.sleep(draw)
+        draws.append((start, time.monotonic()))
+
+    node._publish_image = slow_draw
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    try:
+        assert bring_up(node)
+        executor.add_node(node)
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+        assert len(draws) >= 2
+        gaps = [b[0] - a[1] for a, b in itertools.pairwise(draws)]
+        assert min(gaps) >= period, gaps
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
 def test_a_task_that_cannot_render_is_refused_at_configure(context):
     node = sim_node(context, NAMESPACE, task="SafetyToyBudget-v0", image_period=0.5)
     try:

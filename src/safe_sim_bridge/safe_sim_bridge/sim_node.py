@@ -71,9 +71,9 @@ class SimNodeOptions:
     status_period: float = status_period_option()
     image_period: float = option(
         0.0,
-        "publish a rendered frame of env 0 on sim/image every this many seconds (0: off); "
-        "rendering reads the simulator and never changes the run, but it holds the lock-step "
-        "while it draws (bench/RESULTS.md)",
+        "publish a rendered frame of env 0 on sim/image, each this many seconds after the "
+        "last one was drawn (0: off); rendering reads the simulator and never changes the "
+        "run, but it holds the lock-step while it draws (bench/RESULTS.md)",
         low=0.0,
     )
     image_width: int = option(320, "width of sim/image frames (pixels)", low=1)
@@ -336,8 +336,10 @@ class SimNode(LifecycleNode):
                 self._last_status = now
                 self._report(now)
             if "image" in self._pubs and now - self._last_image >= self.options.image_period:
-                self._last_image = now
                 self._publish_image()
+                # The period runs from the end of the draw: a renderer slower than the period
+                # (software GL on a loaded CPU) still leaves the lock-step a period per frame.
+                self._last_image = time.monotonic()
 
     # ------------------------------------------------------------------ status
     def _waiting_for(self) -> str:
