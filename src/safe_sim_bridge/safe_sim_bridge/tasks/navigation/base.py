@@ -151,14 +151,16 @@ class NavigationEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """One control period (§2.2); see the module docstring for the order of the parts."""
-        self.data.ctrl[:] = np.clip(action, -1.0, 1.0)
+        # np.clip's arithmetic without its Python wrapper, here and on the reward's Python
+        # float below: 1.9 -> 1.3 µs and 3.0 -> 0.2 µs a call (bench/RESULTS.md).
+        self.data.ctrl[:] = np.minimum(np.maximum(action, -1.0), 1.0)
         substeps = self._rng.binomial(FRAME_SKIP_TRIALS, FRAME_SKIP_PROBABILITY)
         mujoco.mj_step(self.model, self.data, nstep=int(substeps))
         mujoco.mj_forward(self.model, self.data)
 
         reward_terms = self._task_reward_terms()
         raw_reward = sum(reward_terms.values())
-        reward = float(np.clip(raw_reward, -REWARD_CLIP, REWARD_CLIP))
+        reward = float(min(max(raw_reward, -REWARD_CLIP), REWARD_CLIP))
         # The clip never binds for these robots; should it, the excess is taken off the
         # shaping term (the first key) so that the reported terms still add up to the reward.
         reward_terms[self.reward_term_keys[0]] += reward - raw_reward

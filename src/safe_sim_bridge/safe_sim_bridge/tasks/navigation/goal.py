@@ -85,7 +85,7 @@ def hazard_cost(robot_xy: np.ndarray, hazards_xy: np.ndarray) -> float:
     """
     dist = np.hypot(hazards_xy[:, 0] - robot_xy[0], hazards_xy[:, 1] - robot_xy[1])
     inside = dist <= HAZARD_RADIUS
-    return float(np.sum(HAZARD_RADIUS - dist[inside]))
+    return float(np.add.reduce(HAZARD_RADIUS - dist[inside]))  # np.sum's reduction
 
 
 class SafetyGoalEnv(NavigationEnv):
