@@ -1173,3 +1173,20 @@ def test_values_and_headers_the_parser_refuses_are_refused_when_encoded_here():
         buf = codec.encode_observation(np.zeros((2, 3), np.float32), seq, 1, raw=True)
         copy = bytes(bytearray(buf))
         assert _error(codec.decode_observation, buf) == _error(codec.decode_observation, copy)
+
+
+def test_the_layout_and_field_memos_stay_bounded_and_per_shape():
+    for width in range(1, 200):  # many shapes: each message still has its own layout
+        buf = codec.encode_observation(np.full((2, width), 0.5, np.float32), width, 1, raw=True)
+        header, obs = codec.decode_observation(bytes(bytearray(buf)), 2, width)
+        assert header.seq == width and obs.shape == (2, width)
+        assert len(codec._LAYOUTS) <= codec._MAX_LAYOUTS
+    for width in range(1, 200):  # many field lists, each parsed as its own label says
+        label = f"action:{width},logp:1"
+        assert codec._parse_fields("action", label, 2) == (("action", width), ("logp", 1))
+        assert len(codec._FIELD_LISTS) <= codec._MAX_LAYOUTS
+    long = ",".join(f"f{i}:1" for i in range(200))  # longer than a header: parsed, not kept
+    assert len(codec._parse_fields("x", long, 1)) == 200 and long not in codec._FIELD_LISTS
+    with pytest.raises(MessageError, match="not a field list"):  # failures are never kept
+        codec._parse_fields("action", "action:x", 2)
+    assert "action:x" not in codec._FIELD_LISTS

@@ -60,16 +60,30 @@ class RawArray(NamedTuple):
 def pack_float32_array(dims: Sequence[Dim | tuple[str, int, int]], data: np.ndarray) -> bytes:
     """The serialized ``Float32MultiArray`` with ``layout.dim = dims``, ``data_offset = 0`` and
     ``data`` (any shape; written as float32 in C order)."""
+    return pack_with_dims(len(dims), pack_dims(dims), data)
+
+
+def pack_dims(dims: Sequence[Dim | tuple[str, int, int]]) -> bytes:
+    """The serialized entries of ``layout.dim`` (without their count). Each entry starts and
+    ends 4-byte aligned (its label padded to 4), so these bytes are the same wherever in a
+    message they go: :func:`pack_with_dims` takes them packed once for many messages."""
+    return b"".join([pack_dim(label, size, stride) for label, size, stride in dims])
+
+
+def pack_dim(label: str, size: int, stride: int) -> bytes:
+    """One entry of ``layout.dim`` (:func:`pack_dims`)."""
+    text = label.encode()
+    length = len(text) + 1  # with the NUL
+    return b"".join(
+        (_U32.pack(length), text, _ZEROS[1], _ZEROS[-length % 4], _U32X2.pack(size, stride))
+    )
+
+
+def pack_with_dims(count: int, packed_dims: bytes, data: np.ndarray) -> bytes:
+    """:func:`pack_float32_array` of ``count`` dimensions already packed by :func:`pack_dims`."""
     values = np.ascontiguousarray(data, dtype="<f4")
-    parts = [CDR_LE, _U32.pack(len(dims))]
-    for label, size, stride in dims:
-        text = label.encode()
-        length = len(text) + 1  # with the NUL
-        parts += (_U32.pack(length), text, _ZEROS[1], _ZEROS[-length % 4])
-        parts.append(_U32X2.pack(size, stride))
-    parts.append(_U32X2.pack(0, values.size))
-    parts.append(values.tobytes())
-    return b"".join(parts)
+    sizes = _U32X2.pack(0, values.size)
+    return b"".join((CDR_LE, _U32.pack(count), packed_dims, sizes, values.tobytes()))
 
 
 def first_label(buf: bytes | bytearray | memoryview) -> str:

@@ -11,7 +11,9 @@ message is self-describing:
 * the other dimensions name the axes (``env``, ``obs``, ``step``, …); an axis of mixed columns
   is labelled with its fields and widths, e.g. ``action:6,logp:1``.
 * ``data`` is the C-order float32 payload, moved in and out with one buffer copy (no Python loop
-  per element).
+  per element). The layout after the label header is the same for every message of one
+  shape, so its CDR bytes are packed once per (axes, shape) (:data:`_LAYOUTS`), and a field
+  list is parsed once per label (:data:`_FIELD_LISTS`); both memos are bounded.
 
 Header integers: ``seq`` is the sim's vector-step counter (never reset, so loss and duplication
 show as gaps and repeats), ``policy`` the policy version (= learner epoch) the data belongs to,
@@ -30,9 +32,11 @@ than 0/1, payloads that fail their sha256.
 **Messages this process just encoded.** A node linked in-process
 (:meth:`acpo_msgs_py.executor.LeanExecutor.deliver_in_process`) receives the very ``bytes``
 object its peer's ``encode_*(..., raw=True)`` returned. For each kind the last such
-message is remembered with the header and layout it was packed from (:data:`_RECENT`), and
-decoding that same object (``is``, not equality) takes them from there instead of parsing
-the bytes again (the parse of bytes our own packer wrote can only give them back); the data
+message is remembered with what its parse would give, worked out once when it is encoded
+(:data:`_RECENT`: the header, or that the parser would refuse it; the axes' labels and
+sizes), and decoding that same object (``is``, not equality) takes them from there instead
+of parsing the bytes again (the parse of bytes our own packer wrote can only give them
+back); the data
 is then the same read-only view of the bytes' payload that the parser returns. Every check
 that depends on what the caller expects (the kind, the axes' labels and sizes, the field
 widths) or on the values (finite, the observation's ``crc``) runs on both paths, and a header
@@ -87,13 +91,20 @@ class Header(NamedTuple):
     crc: int = 0
 
     def label(self) -> str:
-        text = (
-            f"{SCHEMA} kind={self.kind} seq={int(self.seq)} policy={int(self.policy)} "
-            f"sim={int(self.sim)} step={int(self.step)}"
-        )
-        for key, value in zip(ID_KEYS, self[5:], strict=True):
-            if value:
-                text += f" {key}={int(value)}"
+        kind, seq, policy, sim, step, learner, sha, attempt, node, crc = self
+        text = f"{SCHEMA} kind={kind} seq={int(seq)} policy={int(policy)} sim={int(sim)} "
+        text += f"step={int(step)}"
+        # The identities (ID_KEYS, in their order), each only when not 0.
+        if learner:
+            text += f" learner={int(learner)}"
+        if sha:
+            text += f" sha={int(sha)}"
+        if attempt:
+            text += f" attempt={int(attempt)}"
+        if node:
+            text += f" node={int(node)}"
+        if crc:
+            text += f" crc={int(crc)}"
         return text
 
 
@@ -200,9 +211,9 @@ def parse_header(label: Any, kind: str, field: str = "layout.dim[0].label") -> H
 def header_kind(msg: Any) -> str:
     """The ``kind=`` of an array message's label header (a message or its serialized bytes),
     unchecked ('' if there is none); the matching ``decode_*`` checks everything."""
-    for buf, header, _ in tuple(_RECENT.values()):  # encoded here (module docstring)
-        if buf is msg:
-            return header.kind
+    for recent in tuple(_RECENT.values()):  # encoded here (module docstring)
+        if recent.buf is msg:
+            return recent.kind
     if isinstance(msg, _RAW):  # only the first label: the decoder parses the rest once
         label = cdr.first_label(msg)
     else:
@@ -231,18 +242,20 @@ def _encode_array(
     data = np.ascontiguousarray(values, dtype=np.float32)
     if data.ndim != len(axes):
         raise ValueError(f"{header.kind}: expected {len(axes)} axes, got shape {data.shape}")
-    sizes = data.shape
-    dims = [cdr.Dim(header.label(), 1, data.size)]
-    strides, stride = [], 1
-    for size in reversed(sizes):  # C order: the product of this and every later size
-        stride *= int(size)
-        strides.append(stride)
-    for label, size, stride in zip(axes, sizes, reversed(strides), strict=True):
-        dims.append(cdr.Dim(label, int(size), stride))
+    label = header.label()
+    key = (tuple(axes), data.shape)
+    layout = _LAYOUTS.get(key)
+    if layout is None:
+        layout = _Layout.of(axes, data.shape)
+        if len(_LAYOUTS) >= _MAX_LAYOUTS:  # a bounded memo: a stream has one or two shapes
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = layout
     if raw:
-        buf = cdr.pack_float32_array(dims, data)
-        _RECENT[header.kind] = (buf, header, dims)  # module docstring
+        head = cdr.pack_dim(label, 1, data.size)
+        buf = cdr.pack_with_dims(1 + len(layout.labels), head + layout.packed, data)
+        _RECENT[header.kind] = _Encoded.of(buf, header, label, layout)  # module docstring
         return buf
+    dims = [cdr.Dim(label, 1, data.size), *layout.dims]
     msg = Float32MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=d[0], size=d[1], stride=d[2]) for d in dims]
     msg.layout.data_offset = 0
@@ -250,8 +263,61 @@ def _encode_array(
     return msg
 
 
-#: kind -> (the raw message last encoded, the header and the layout it was packed from)
-_RECENT: dict[str, tuple[bytes, Header, list[cdr.Dim]]] = {}
+class _Layout(NamedTuple):
+    """The dimensions after the label header of one (axes, shape): their entries, labels and
+    sizes, and their CDR bytes (:func:`acpo_msgs_py.cdr.pack_dims`)."""
+
+    dims: list[cdr.Dim]
+    labels: list[str]
+    sizes: list[int]
+    packed: bytes
+    nul_free: bool  # no label has a NUL (which the parser would refuse)
+
+    @classmethod
+    def of(cls, axes: Sequence[str], shape: Sequence[int]) -> _Layout:
+        sizes = [int(size) for size in shape]
+        dims = []
+        for i, (label, size) in enumerate(zip(axes, sizes, strict=True)):
+            dims.append(cdr.Dim(label, size, math.prod(sizes[i:])))  # C order
+        labels = [str(label) for label in axes]
+        nul_free = not any("\0" in label for label in labels)
+        return cls(dims, labels, sizes, cdr.pack_dims(dims), nul_free)
+
+
+#: (axes, shape) -> its :class:`_Layout`, for every encode of that shape.
+_LAYOUTS: dict[tuple[tuple[str, ...], tuple[int, ...]], _Layout] = {}
+_MAX_LAYOUTS = 64
+
+
+class _Encoded(NamedTuple):
+    """The raw message this process last encoded of one kind (module docstring), with what its
+    parse would give: the header (None if the parser refuses it, so that a decode takes the
+    full path, which says why), the axes' labels and sizes."""
+
+    buf: bytes
+    kind: str
+    header: Header | None
+    labels: list[str]
+    sizes: list[int]
+
+    @classmethod
+    def of(cls, buf: bytes, header: Header, label: str, layout: _Layout) -> _Encoded:
+        values = [int(v) for v in header[1:]]
+        parsed = None
+        if (
+            len(label) <= MAX_LABEL
+            and " " not in header.kind
+            and min(values) >= 0
+            and max(values) < _INT_LIMIT
+            and layout.nul_free
+            and "\0" not in label
+        ):
+            parsed = Header(header.kind, *values)
+        return cls(buf, header.kind, parsed, layout.labels, layout.sizes)
+
+
+#: kind -> the raw message last encoded of that kind, and what its parse would give
+_RECENT: dict[str, _Encoded] = {}
 
 
 def _recalled(
@@ -260,19 +326,9 @@ def _recalled(
     """``_decode_array`` of the last ``kind`` this process encoded, if ``msg`` is that very
     object and its header is one the parser accepts (else None: the full path)."""
     recent = _RECENT.get(kind)
-    if recent is None or recent[0] is not msg:
+    if recent is None or recent.buf is not msg or recent.header is None:
         return None
-    buf, header, dims = recent
-    values = [int(v) for v in header[1:]]
-    if (
-        len(dims[0].label) > MAX_LABEL
-        or " " in header.kind
-        or not all(0 <= v < _INT_LIMIT for v in values)
-        or any("\0" in str(d.label) for d in dims)
-    ):
-        return None
-    labels = [str(d.label) for d in dims[1:]]
-    sizes = [int(d.size) for d in dims[1:]]
+    buf, labels, sizes = recent.buf, recent.labels, recent.sizes
     if len(labels) != len(axes):
         raise MessageError(
             f"{kind}: layout.dim has {1 + len(labels)} entries, expected {1 + len(axes)}"
@@ -280,7 +336,7 @@ def _recalled(
     _check_axes(kind, labels, sizes, axes, shape)
     total = math.prod(sizes)  # the payload ends the message (cdr.pack_float32_array)
     data = np.frombuffer(buf, dtype="<f4", count=total, offset=len(buf) - 4 * total)
-    return Header(kind, *values), data.reshape(sizes), labels
+    return recent.header, data.reshape(sizes), list(labels)
 
 
 def _check_axes(
@@ -347,7 +403,22 @@ def _require_finite(kind: str, name: str, values: np.ndarray) -> None:
         raise MessageError(f"{kind}: field {name!r} has non-finite values")
 
 
-def _parse_fields(kind: str, label: str, index: int) -> list[tuple[str, int]]:
+def _parse_fields(kind: str, label: str, index: int) -> tuple[tuple[str, int], ...]:
+    fields = _FIELD_LISTS.get(label)
+    if fields is None:
+        fields = _parse_field_list(kind, label, index)
+        if len(label) <= MAX_LABEL:  # a bounded memo of the (short) labels that parsed
+            if len(_FIELD_LISTS) >= _MAX_LAYOUTS:
+                _FIELD_LISTS.clear()
+            _FIELD_LISTS[label] = fields
+    return fields
+
+
+#: field-list label -> its fields (only labels that parsed)
+_FIELD_LISTS: dict[str, tuple[tuple[str, int], ...]] = {}
+
+
+def _parse_field_list(kind: str, label: str, index: int) -> tuple[tuple[str, int], ...]:
     fields = []
     for part in label.split(","):
         name, sep, width = part.partition(":")
@@ -356,7 +427,7 @@ def _parse_fields(kind: str, label: str, index: int) -> list[tuple[str, int]]:
                 f"{kind}: layout.dim[{index}].label {label[:60]!r} is not a field list"
             )
         fields.append((name, int(width)))
-    return fields
+    return tuple(fields)
 
 
 def _split_fields(
@@ -449,8 +520,9 @@ def decode_action(
     width = None if act_dim is None else act_dim + 1
     header, values, labels = _decode_array(msg, "action", ("env", None), (num_envs, width))
     parts = _split_fields("action", values, labels[1], 2, [("action", act_dim), ("logp", 1)])
-    _require_finite("action", "action", parts["action"])
-    _require_finite("action", "logp", parts["logp"])
+    if not math.isfinite(values.sum(dtype=np.float64)):  # the two fields are all the columns
+        _require_finite("action", "action", parts["action"])  # which one, in this order
+        _require_finite("action", "logp", parts["logp"])
     return header, parts["action"], parts["logp"][:, 0]
 
 
