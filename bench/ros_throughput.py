@@ -14,7 +14,10 @@ Three ways to train the same task, N and algorithm config, each for ``--epochs``
 repeats the whole sequence R times (each ratio against the same repetition's offline run);
 ``--inspection on off`` runs the graph modes with and without the sim's per-step
 ``sim/reward`` and ``sim/cost`` topics; ``--in-process on off`` runs the composed graph with
-its lock-step pair linked in-process (the default) and through DDS (``ACPO_IN_PROCESS``).
+its lock-step pair linked in-process (the default) and through DDS (``ACPO_IN_PROCESS``);
+``--fastdds-profile on off`` runs the three-process graph with and without the stack's Fast DDS
+profile (``acpo_msgs_py/middleware.py``; the composed graph runs in this process, whose
+profile is chosen once, at start: on unless ``ACPO_FASTDDS_PROFILE=0``).
 
 Reported per mode: training steps/s (env steps of an epoch / wall time of the epoch, rollout
 and update together, mean over the epochs after the first, which carries start-up), rollout
@@ -48,6 +51,7 @@ from rclpy.context import Context
 from acpo_learner.algos import get_algorithm
 from acpo_learner.nodes.stack import run_stack
 from acpo_learner.runner import RunConfig, train
+from acpo_msgs_py.middleware import PROFILE, PROFILE_VARIABLES, SWITCH, use_stack_profile
 
 BIN = Path(sys.executable).parent
 
@@ -69,6 +73,8 @@ def offline(run: RunConfig, cfg) -> list[dict]:
 
 #: Sim node options of the graph modes (``--inspection off``: no per-step sim/reward, sim/cost).
 SIM_OPTIONS: dict[str, bool] = {}
+#: Whether the three processes use the stack's Fast DDS profile (``--fastdds-profile``).
+CHILD_PROFILE = {"on": True}
 
 
 def composed(run: RunConfig, cfg) -> list[dict]:
@@ -104,7 +110,11 @@ def three_processes(run: RunConfig, cfg) -> list[dict]:
         kill -INT $S $E; wait $S $E
     """
     wrapper = ["unshare", "-n"] if netns else []
-    subprocess.run([*wrapper, "bash", "-c", script], cwd=run.run_dir, check=True)
+    env = dict(os.environ)
+    if env.get(PROFILE_VARIABLES[0]) == str(PROFILE):  # this process's choice: each child decides
+        del env[PROFILE_VARIABLES[0]]
+    env[SWITCH] = "1" if CHILD_PROFILE["on"] else "0"
+    subprocess.run([*wrapper, "bash", "-c", script], cwd=run.run_dir, check=True, env=env)
     lines = (Path(run.run_dir) / "metrics.jsonl").read_text().splitlines()
     return [json.loads(line) for line in lines]
 
@@ -130,29 +140,36 @@ def main() -> None:
         help="the composed graph's lock-step pair linked in-process (ACPO_IN_PROCESS)",
     )  # fmt: skip
     parser.add_argument(
+        "--fastdds-profile", nargs="+", default=["on"], choices=["on", "off"],
+        help="the stack's Fast DDS profile in the three-process graph (ACPO_FASTDDS_PROFILE)",
+    )  # fmt: skip
+    parser.add_argument(
         "--executors", nargs="+", default=["lean"], choices=["lean", "rclpy"],
         help="ACPO_EXECUTOR values to run the graph modes with",
     )  # fmt: skip
     args = parser.parse_args()
+    profile_status = use_stack_profile()  # before this process's first participant
     cls = get_algorithm(args.algorithm)
     cfg = cls.config_class(
         steps_per_epoch=args.steps_per_epoch, total_steps=args.epochs * args.steps_per_epoch
     )
     print(
         f"task {args.task}, {args.algorithm} (default config, steps_per_epoch "
-        f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode"
+        f"{cfg.steps_per_epoch}), N={args.num_envs}, {args.epochs} epochs per mode; "
+        f"Fast DDS profile of this process (offline, composed): {profile_status}"
     )
     results: dict[str, list[dict[str, float]]] = {}
-    one_rep = [(mode, None, None, None) for mode in args.modes if mode == "offline"]
+    one_rep = [(mode, None, None, None, None) for mode in args.modes if mode == "offline"]
     one_rep += [
-        (m, e, i, p)
+        (m, e, i, p, f)
         for e in args.executors
         for i in args.inspection
         for m in args.modes
         if m != "offline"
         for p in (args.in_process if m == "composed" else ["on"])
+        for f in (args.fastdds_profile if m == "3-process" else ["on"])
     ]
-    for mode, executor, inspection, linked in one_rep * args.reps:  # reps alternate
+    for mode, executor, inspection, linked, profile in one_rep * args.reps:  # reps alternate
         label = mode
         if executor is not None:
             os.environ["ACPO_EXECUTOR"] = executor
@@ -162,6 +179,9 @@ def main() -> None:
             tags += [f"inspection {inspection}"] if len(args.inspection) > 1 else []
             if mode == "composed" and len(args.in_process) > 1:
                 tags.append(f"in-process {linked}")
+            CHILD_PROFILE["on"] = profile == "on"
+            if mode == "3-process" and len(args.fastdds_profile) > 1:
+                tags.append(f"Fast DDS profile {profile}")
             label = f"{mode} ({', '.join(tags)})" if tags else mode
         run_dir = tempfile.mkdtemp(prefix=f"ros-bench-{mode}-")
         run = RunConfig(

@@ -13,6 +13,8 @@ import tempfile
 
 import pytest
 
+from acpo_msgs_py.middleware import use_stack_profile
+
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"))
@@ -20,6 +22,9 @@ os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="acpo-test-roslog-"
 # hundreds of short-lived learners, each of which would otherwise run torch.compile. The
 # compiled backend has its own tests (tests/learner/test_grad_backends.py).
 os.environ.setdefault("ACPO_GRAD_BACKEND", "hand")
+# The stack's Fast DDS profile, as every process of the stack uses it (acpo_msgs_py/middleware.py),
+# before the session's first participant; tests/ros/test_fastdds_profile.py runs without it too.
+use_stack_profile()
 
 
 @pytest.fixture

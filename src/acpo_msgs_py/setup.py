@@ -10,6 +10,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
+    package_data={PACKAGE: ["fastdds_profiles.xml"]},  # acpo_msgs_py/middleware.py
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
@@ -17,7 +18,7 @@ setup(
         ("share/" + PACKAGE + "/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,  # the Fast DDS profile is read from its path
     maintainer="ACPO stack maintainers",
     maintainer_email="maintainers@acpo-stack.org",
     description=(

@@ -25,6 +25,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from acpo_msgs_py.executor import make_executor
+from acpo_msgs_py.middleware import use_stack_profile
 
 
 class StopOnSignal:
@@ -108,6 +109,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int
     Returns 1 without spinning when bringing it up failed (the log says why), 2 when building
     the node raises ``ValueError`` or rclpy's ``ParameterException`` (a bad parameter: one
     line on stderr)."""
+    profile = use_stack_profile()  # before the participant exists (acpo_msgs_py/middleware.py)
     rclpy.init(
         args=args if args is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
@@ -118,6 +120,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int
         print(f"{os.path.basename(sys.argv[0])}: error: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    node.get_logger().debug(f"Fast DDS profile: {profile}")
     executor = make_executor()
     try:
         if getattr(getattr(node, "options", None), "autostart", False) and not bring_up(node):

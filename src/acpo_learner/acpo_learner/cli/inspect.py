@@ -53,6 +53,7 @@ from acpo_learner.cli.errors import (
     seconds_argument,
 )
 from acpo_msgs_py import DEFAULT_NAMESPACE, TOPICS, resolve
+from acpo_msgs_py.middleware import use_stack_profile
 
 PROG = "acpo-inspect"
 #: Default ``--timeout`` of each subcommand, in seconds (an epoch can take minutes).
@@ -430,6 +431,7 @@ class Session:
         from rclpy.signals import SignalHandlerOptions
 
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        use_stack_profile()  # acpo_msgs_py/middleware.py
         self.stop, self.note = stop, note or (lambda text: None)
         self.context = Context()
         # args=None: rclpy reads sys.argv, so `--ros-args ...` after the command is honoured

@@ -45,6 +45,7 @@ from acpo_learner.cli.errors import (
     seconds_argument,
 )
 from acpo_msgs_py import DEFAULT_NAMESPACE, TOPICS, resolve
+from acpo_msgs_py.middleware import use_stack_profile
 
 PROG = "acpo-record"
 #: rosbag2 bag format version written (Jazzy's).
@@ -361,6 +362,7 @@ def record(
     own = context is None
     if own:
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        use_stack_profile()  # acpo_msgs_py/middleware.py
         context = Context()
         # args=None: rclpy reads sys.argv, so `--ros-args ...` after the command is honoured
         rclpy.init(args=None, context=context, signal_handler_options=SignalHandlerOptions.NO)

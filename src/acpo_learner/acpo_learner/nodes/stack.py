@@ -57,6 +57,7 @@ from acpo_learner.nodes.policy_executor import PolicyExecutor
 from acpo_learner.runner import RunConfig
 from acpo_msgs_py import DEFAULT_NAMESPACE
 from acpo_msgs_py.executor import make_executor
+from acpo_msgs_py.middleware import use_stack_profile
 from acpo_msgs_py.run import StopOnSignal, bring_up, spin_until
 from safe_sim_bridge.sim_node import SimNode
 
@@ -219,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"acpo-stack: error: --record: {bag} exists already", file=sys.stderr)
         return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    use_stack_profile()  # before the participant exists (acpo_msgs_py/middleware.py)
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = StopOnSignal()
     try:
