@@ -57,7 +57,7 @@ def test_the_event_thread_wakes_less(runs):
         return events / report["round_trips"]
 
     with_profile, without = per_round_trip(runs[True][0]), per_round_trip(runs[False][0])
-    # Measured on two idle cores: ~2.9 without, ~0.45 with; a loaded machine makes round trips
+    # Measured on two idle cores: ~2.9 without, ~0.08 with; a loaded machine makes round trips
     # longer, which lets fewer samples share a wake, so the margin is wide.
     assert without >= 1.0, runs[False][0]
     assert with_profile < 0.5 * without, (with_profile, without)

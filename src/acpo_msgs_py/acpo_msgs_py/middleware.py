@@ -4,7 +4,7 @@ Fast DDS reads its XML profiles once, when the process creates its first partici
 ``rclpy.init``), from the file named by ``FASTRTPS_DEFAULT_PROFILES_FILE``, else from
 ``DEFAULT_FASTRTPS_PROFILES.xml`` in the working directory. :func:`use_stack_profile`, called
 by every entry point of the stack before ``rclpy.init``, points that variable at the stack's
-file, which sets one timing of reliable writers (the file says which and why: fewer wakes of
+file, which sets two timings of reliable writers (the file says which and why: fewer wakes of
 Fast DDS's event thread per lock-step message, with no QoS policy changed). It does nothing
 when the user has chosen profiles already (either variable set, or the working directory's
 file present), when the process runs another middleware (``RMW_IMPLEMENTATION``), or when
